@@ -30,9 +30,10 @@ bound when the daemon falls behind), the rate the labels actually came out
 at, ``frames_dropped`` from the daemon's status (control socket, before and
 after), frames missing or duplicated at the subscriber, and the daemon
 process's CPU time (``/proc/<pid>/stat`` utime + stime) per frame -- all of
-it, and its main thread alone (the event loop with the per-frame labeling;
-the rest is the labeler's worker threads: calibration, refits) -- and per
-wall second (1.0 = one core busy).
+it, its worker process (calibrations and refits, ``worker_process``)
+included, and its main thread alone (the event loop with the per-frame
+labeling; the rest is ZeroMQ's I/O thread and the worker) -- and per wall
+second (1.0 = one core busy).
 
 A rate is *sustained* when no frame was dropped or lost, each was answered
 exactly once, the labels came out at >= 95 % of the rate, and the
@@ -92,13 +93,45 @@ def _free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
+def _children(pid: int) -> list[int]:
+    """Every live descendant of ``pid`` (the daemon's worker process for calibrations
+    and refits, multiprocessing's resource tracker)."""
+    parent: dict[int, int] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat", encoding="ascii") as fh:
+                text = fh.read()
+        except OSError:
+            continue
+        parent[int(entry)] = int(text[text.rindex(")") + 2:].split()[1])
+    found, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        found += kids
+        todo += kids
+    return found
+
+
+def _tree_cpu_s(pid: int) -> float:
+    """CPU seconds of the daemon and its live descendants (its worker process)."""
+    total = _proc_cpu_s(pid)
+    for child in _children(pid):
+        try:
+            total += _proc_cpu_s(child)
+        except OSError:  # ended meanwhile
+            pass
+    return total
+
+
 def _proc_cpu_s(pid: int, *, main_thread: bool = False) -> float:
     """utime + stime of a process (or of its main thread), seconds.
 
     ``/proc/<pid>/stat`` fields 14 and 15 (every thread, the finished ones
     included), or ``/proc/<pid>/task/<pid>/stat`` for the main thread alone
-    (the event loop: decoding, labeling, encoding, sending), so that the rest
-    is what the labeler's worker threads (calibration, refits) took.
+    (the event loop: decoding, labeling, encoding, sending).
     """
     path = f"/proc/{pid}/task/{pid}/stat" if main_thread else f"/proc/{pid}/stat"
     with open(path, encoding="ascii") as fh:
@@ -188,13 +221,13 @@ async def _measure_step(*, name, rate_hz, n_frames, max_rate, pub, feed, log, co
     from kdlabel.replay.demo_live import latency_summary_ms, stream_phase
 
     st0 = await control.status()
-    cpu0, main0, t0 = _proc_cpu_s(pid), _proc_cpu_s(pid, main_thread=True), time.monotonic()
+    cpu0, main0, t0 = _tree_cpu_s(pid), _proc_cpu_s(pid, main_thread=True), time.monotonic()
     start, messages0 = feed.position, log.n_messages
     stats = await stream_phase(pub, feed, rate_hz=rate_hz, max_rate=max_rate,
                                max_frames=n_frames)
     end = feed.position
     complete = await _drain(log, messages0 + stats.frames_sent)
-    cpu1, main1, t1 = _proc_cpu_s(pid), _proc_cpu_s(pid, main_thread=True), time.monotonic()
+    cpu1, main1, t1 = _tree_cpu_s(pid), _proc_cpu_s(pid, main_thread=True), time.monotonic()
     st1 = await control.status()
     check = log.frames_check(end, first=start)
     got = log.count[start:end] > 0
@@ -251,6 +284,8 @@ async def _run(args) -> dict:
                        "--subject", SUBJECT, "--input", pub.endpoint, "--output", output,
                        "--control", control_ep, "--state-dir", str(Path(tmp) / "state"),
                        "--status-interval-s", "0.5", "--log-level", "INFO"]
+                if not args.worker_process:
+                    cmd.append("--no-worker-process")
                 log_path = Path(tmp) / "daemon.log"
                 with _daemon_process(cmd, log_path) as proc:
                     control = _Control(ctx, control_ep)
@@ -414,6 +449,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="row order and occlusions")
     parser.add_argument("--calibration-timeout-s", type=float, default=180.0, metavar="S",
                         help="give up when not calibrated after this long (default: 180)")
+    parser.add_argument("--worker-process", action=argparse.BooleanOptionalAction, default=True,
+                        help="the daemon's worker_process setting (default: yes, as the daemon)")
     parser.add_argument("--json", metavar="OUT.json", help="also write every step as JSON")
     args = parser.parse_args(argv)
     if not sys.platform.startswith("linux"):

@@ -155,6 +155,11 @@ class DaemonConfig:
     drift_threshold_mm : float, default=15.0
         Residual above which a marker is reported as drifting, millimetres;
         > 0.
+    worker_process : bool, default=True
+        Run calibrations and refits of the subject model in a worker process
+        (one per daemon process, started on first use) instead of a thread,
+        so that their Python work does not hold up the per-frame labeling;
+        false keeps everything in this process.
     log_level : str, default="INFO"
         One of ``DEBUG``, ``INFO``, ``WARNING``, ``ERROR``, ``CRITICAL``
         (any case; stored upper-case).
@@ -180,6 +185,7 @@ class DaemonConfig:
     rcvhwm: int = 10_000
     sndhwm: int = 10_000
     drift_threshold_mm: float = 15.0
+    worker_process: bool = True
     log_level: str = "INFO"
 
     def __post_init__(self) -> None:
@@ -238,6 +244,8 @@ class DaemonConfig:
         if not (math.isfinite(threshold) and threshold > 0):
             raise _bad("drift_threshold_mm", "a finite number of millimetres > 0", threshold)
         put("drift_threshold_mm", float(threshold))
+        if not isinstance(self.worker_process, bool):
+            raise _bad("worker_process", "true or false", self.worker_process)
         if not isinstance(self.log_level, str) or self.log_level.upper() not in LOG_LEVELS:
             raise _bad("log_level", f"one of {', '.join(LOG_LEVELS)}", self.log_level)
         put("log_level", self.log_level.upper())

@@ -30,7 +30,7 @@ import sys
 from collections.abc import Sequence
 
 from .config import LOG_LEVELS, ConfigError, DaemonConfig, load_config
-from .service import DaemonError, LabelerLoadError, LabelingService
+from .service import DaemonError, LabelerLoadError, LabelingService, shutdown_worker_pool
 
 __all__ = ["add_arguments", "main", "run"]
 
@@ -62,6 +62,9 @@ _FLAGS: tuple[tuple[str, tuple[str, ...], dict[str, object]], ...] = (
     ("labeling", ("--drift-threshold-mm",), dict(
         type=float, metavar="MM",
         help="residual reported as a drift event, millimetres (default: 15)")),
+    ("labeling", ("--worker-process",), dict(
+        action=argparse.BooleanOptionalAction,
+        help="calibrate and refit in a worker process, off the labeling thread (default: yes)")),
     ("network", ("--input",), dict(
         metavar="ENDPOINT",
         help="frames source the SUB socket connects to (default: tcp://127.0.0.1:5560)")),
@@ -208,10 +211,10 @@ def run(args: argparse.Namespace) -> int:
         _fail(exc)
         return 2
     _configure_logging(config.log_level)
-    # Calibration and refits run in worker threads; with CPython's default 5 ms switch
-    # interval a worker holding the GIL delays a frame by up to 5 ms.  0.5 ms keeps the
-    # per-frame labeling on time (the workers' throughput barely changes).  Process-wide,
-    # so set here, in the daemon's own process, never by the library.
+    # Without worker_process calibration and refits run in worker threads; with CPython's
+    # default 5 ms switch interval a worker holding the GIL delays a frame by up to 5 ms.
+    # 0.5 ms keeps the per-frame labeling on time (the workers' throughput barely changes).
+    # Process-wide, so set here, in the daemon's own process, never by the library.
     sys.setswitchinterval(_SWITCH_INTERVAL_S)
     loader = functools.partial(load_config, config_path, overrides=overrides)
     try:
@@ -222,6 +225,8 @@ def run(args: argparse.Namespace) -> int:
     except DaemonError as exc:
         _fail(exc)
         return 1
+    finally:
+        shutdown_worker_pool()  # a calibration still running is abandoned, not waited for
     return 0
 
 

@@ -47,10 +47,13 @@ import contextlib
 import json
 import logging
 import os
+import multiprocessing
 import tempfile
+import threading
 import time
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from pathlib import Path
+from concurrent.futures import ProcessPoolExecutor
 from typing import Any, Protocol
 
 import numpy as np
@@ -193,15 +196,66 @@ def default_labeler_factory(
         template = load_model(config.model)
     except (ModelError, OSError) as exc:
         raise LabelerLoadError(f"model {config.model!r}: {exc}") from exc
-    kwargs = dict(
+    kwargs: dict[str, Any] = dict(
         calibration_max_s=config.calibration_max_s,
         calibration_min_s=config.calibration_min_s,
         drift_threshold_mm=config.drift_threshold_mm,
         defer_checks=True,  # run by _handle_frame after publishing
     )
+    if config.worker_process:
+        kwargs["executor"] = worker_pool()
     if state is None:
         return LiveLabeler(template, **kwargs)
     return LiveLabeler.from_state_dict(template, state, **kwargs)
+
+
+_pool_lock = threading.Lock()
+_pool: ProcessPoolExecutor | None = None
+
+
+def _warm_worker() -> bool:
+    """Runs first in a new worker process: import the engine before a calibration needs it."""
+    import kdlabel.engine.live  # noqa: F401
+
+    return True
+
+
+def worker_pool() -> ProcessPoolExecutor:
+    """The process-wide worker process for calibrations and refits (``worker_process``).
+
+    Started on first use (``spawn``: a fresh interpreter, safe beside ZeroMQ's
+    threads), with one job queued that imports the engine; shared by every
+    labeler of this process (reloads included).  A worker that dies breaks the
+    pool: the labeler then runs its jobs in threads, and the next call here
+    starts a new pool.  :func:`shutdown_worker_pool` stops it.
+
+    Returns
+    -------
+    concurrent.futures.ProcessPoolExecutor
+    """
+    global _pool
+    with _pool_lock:
+        if _pool is None or getattr(_pool, "_broken", False):
+            _pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            _pool.submit(_warm_worker)
+        return _pool
+
+
+def shutdown_worker_pool() -> None:
+    """Stop the worker process, abandoning queued and running jobs (at exit)."""
+    global _pool
+    with _pool_lock:
+        pool, _pool = _pool, None
+    if pool is None:
+        return
+    processes = list(getattr(pool, "_processes", {}).values())  # to stop a running job now
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        with contextlib.suppress(Exception):
+            proc.terminate()
+    for proc in processes:
+        with contextlib.suppress(Exception):
+            proc.join(timeout=5.0)
 
 
 def state_path(config: DaemonConfig) -> Path:

@@ -56,9 +56,12 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 import uuid
 from collections import deque
 from collections.abc import Mapping
+from concurrent.futures import BrokenExecutor, Executor, Future
+from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
@@ -221,14 +224,17 @@ class LiveOptions:
     tracker_max_missing_frames : int
         Gap the internal tracker (and the source-id mapping) bridges.
     background : bool
-        Run calibration in a worker thread (True) or within ``push``.
+        Run calibrations and refits in the background (the labeler's
+        ``executor``, else a worker thread) or within ``push``.
     defer_checks : bool
         The periodic rigid check of every labeled marker (about 1 ms every
-        ``verify_every_frames``) and the search for missing segments among
-        unlabeled points (4-10 ms, see ``extend_interval_s``) run in :meth:`maintain`,
+        ``verify_every_frames``), the rigid prediction that confirms a drift
+        (0.2-0.6 ms) and the search for missing segments among unlabeled
+        points (4-10 ms, see ``extend_interval_s``) run in :meth:`maintain`,
         which the caller calls after it has used the frame's labels (the
-        daemon: after publishing); what it finds applies from the next frame
-        on.  A check left pending runs at the start of the next ``push``.
+        daemon: after publishing); what they find applies from the next frame
+        on (a confirmed drift keeps its label one frame longer).  A check left
+        pending runs at the start of the next ``push``.
     """
 
     default_rate_hz: float = DEFAULT_RATE_HZ
@@ -1056,28 +1062,75 @@ def _run_refit(points_mm: np.ndarray, model: SubjectModel, segments, drift_thres
 
 
 class _Job:
-    """A calibration running in a worker thread."""
+    """A calibration or refit running in the background: on ``executor`` when one is given
+    (e.g. a process pool, which keeps the work off this process's GIL), else in a worker
+    thread.  A job whose executor is broken or shut down (its worker process died) runs
+    in a thread instead."""
 
-    def __init__(self, fn, args) -> None:
-        self.result: _Calibration | None = None
-        self.error: BaseException | None = None
+    def __init__(self, fn, args, executor: Executor | None = None) -> None:
+        self._fn, self._args = fn, args
+        self._future: Future | None = None
+        self._result = None
+        self._error: BaseException | None = None
         self._done = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(fn, args), name="kdlabel-live-calibration",
-                                        daemon=True)
-        self._thread.start()
+        if executor is not None:
+            try:
+                self._future = executor.submit(fn, *args)
+            except (BrokenExecutor, RuntimeError) as exc:
+                logger.warning("live labeler: background executor unusable (%r); using a thread", exc)
+        if self._future is None:
+            self._start_thread()
 
-    def _run(self, fn, args) -> None:
+    def _start_thread(self) -> None:
+        thread = threading.Thread(target=self._run, name="kdlabel-live-calibration", daemon=True)
+        thread.start()
+
+    def _run(self) -> None:
         try:
-            self.result = fn(*args)
+            self._result = self._fn(*self._args)
         except BaseException as exc:  # noqa: BLE001 - handed to the owner thread
-            self.error = exc
+            self._error = exc
         finally:
             self._done.set()
 
+    def _settle(self) -> bool:
+        """Collect the future's outcome once it is done; False while still running."""
+        fut = self._future
+        if fut is None:
+            return self._done.is_set()
+        if not fut.done():
+            return False
+        self._future = None
+        exc = fut.exception()
+        if isinstance(exc, BrokenExecutor):
+            logger.warning("live labeler: background worker died (%r); running the job in a thread", exc)
+            self._start_thread()
+            return False
+        self._result, self._error = (None, exc) if exc is not None else (fut.result(), None)
+        self._done.set()
+        return True
+
+    @property
+    def result(self):
+        return self._result
+
+    @property
+    def error(self) -> BaseException | None:
+        return self._error
+
     def done(self) -> bool:
-        return self._done.is_set()
+        return self._settle()
 
     def wait(self, timeout_s: float | None) -> bool:
+        fut = self._future
+        if fut is not None:
+            deadline = None if timeout_s is None else time.monotonic() + timeout_s
+            futures_wait([fut], timeout=timeout_s)
+            if self._settle():
+                return True
+            if self._future is not None:
+                return False
+            timeout_s = None if deadline is None else max(0.0, deadline - time.monotonic())
         return self._done.wait(timeout_s)
 
 
@@ -1176,6 +1229,12 @@ class LiveLabeler:
         ``drift_frames`` consecutive frames, and the marker's rigid
         prediction does not excuse it, the label is dropped (a drift event)
         and re-matched.
+    executor : concurrent.futures.Executor or None, default=None
+        Where background calibrations and refits run (with ``background``):
+        None starts a thread per job; a process pool (whose workers import
+        this module) keeps their Python work off the labeling thread's GIL,
+        so that they do not delay frames.  A job whose worker dies is rerun
+        in a thread.
     **options
         Fields of :class:`LiveOptions`.
 
@@ -1202,7 +1261,8 @@ class LiveLabeler:
     """
 
     def __init__(self, template: Template, *, calibration_max_s: float = 10.0, calibration_min_s: float = 2.0,
-                 drift_threshold_mm: float = 15.0, **options: Any) -> None:
+                 drift_threshold_mm: float = 15.0, executor: Executor | None = None,
+                 **options: Any) -> None:
         if not isinstance(template, Template):
             raise TypeError(f"template: expected a Template, got {type(template).__name__}")
         known = {f.name for f in fields(LiveOptions)}
@@ -1215,6 +1275,10 @@ class LiveLabeler:
             raise ValueError(f"calibration_min_s: expected at most calibration_max_s "
                              f"({self.calibration_max_s}), got {self.calibration_min_s}")
         self.drift_threshold_mm = _positive("drift_threshold_mm", drift_threshold_mm)
+        if executor is not None and not callable(getattr(executor, "submit", None)):
+            raise TypeError(f"executor: expected a concurrent.futures.Executor or None, "
+                            f"got {type(executor).__name__}")
+        self._executor = executor
         self.options = replace(LiveOptions(), **options)
         self.template = template
         self.markers = tuple(template.markers)
@@ -1281,6 +1345,7 @@ class LiveLabeler:
         self._extend_interval = 1
         self._pending_check = None
         self._pending_extend = None
+        self._pending_confirm = None
         self._force_match = False
 
     def _decimation_for(self, rate_hz: float) -> int:
@@ -1333,7 +1398,8 @@ class LiveLabeler:
             if ids.shape != (p.shape[0],) or (ids.size and ids.dtype.kind not in "iu"):
                 raise ValueError(f"ids: expected integers of shape ({p.shape[0]},), "
                                  f"got shape {ids.shape} dtype {ids.dtype}")
-        if self._pending_check is not None or self._pending_extend is not None:
+        if (self._pending_check is not None or self._pending_extend is not None
+                or self._pending_confirm is not None):
             self.maintain()
         frame = self.n_frames_
         self.n_frames_ += 1
@@ -1380,8 +1446,22 @@ class LiveLabeler:
         :meth:`push` once the labels were used."""
         pending, self._pending_check = self._pending_check, None
         extend, self._pending_extend = self._pending_extend, None
+        confirm, self._pending_confirm = self._pending_confirm, None
         if self.state == "calibrating":
             return
+        if confirm is not None:
+            dropped, p, rows, res, frame = confirm
+            pos_ext = np.concatenate([self._prev, np.full((1, 3), np.nan)])  # the frame's labels
+            dropped = self._confirm_drift(dropped, p, rows, pos_ext)
+            if dropped.size:
+                self._drop(dropped, res, frame)
+                self._prev[dropped] = np.nan
+                self._force_match = True
+                if pending is not None:
+                    # The rigid check of the same frame sees them unlabeled, as without deferral.
+                    mk_rows, index = pending[3], pending[4]
+                    index[dropped] = -1
+                    mk_rows[np.isin(mk_rows, dropped)] = -1
         if pending is not None:
             p, rows, vids, mk_rows, index, pos_ext, frame, res = pending
             before = self._marker_track.copy()
@@ -1581,7 +1661,7 @@ class LiveLabeler:
                 self._candidate)
         logger.info("live labeler: calibrating on %d frames (%d tracks)", points.shape[0], points.shape[1])
         if o.background:
-            self._job = _Job(_run_calibration, args)
+            self._job = _Job(_run_calibration, args, self._executor)
             return
         try:
             result, error = _run_calibration(*args), None
@@ -1687,7 +1767,7 @@ class LiveLabeler:
         args = (self._res_frames[: self._res_fill].astype(float), self._cal.model, _segments(self.template),
                 self.drift_threshold_mm, o)
         if o.background:
-            self._refine_job = _Job(_run_refit, args)
+            self._refine_job = _Job(_run_refit, args, self._executor)
             return
         try:
             result = _run_refit(*args)
@@ -1741,7 +1821,13 @@ class LiveLabeler:
         self._bad_count = (self._bad_count + 1) * bad
         dropped = np.flatnonzero(self._bad_count >= o.drift_frames)
         if dropped.size:
-            dropped = self._confirm_drift(dropped, p, rows, pos_ext)
+            if o.defer_checks:
+                # Their rigid prediction (a fit per marker) is checked after publishing; a
+                # confirmed drift drops the label from the next frame on.
+                self._pending_confirm = (dropped, p, rows, res, frame)
+                dropped = self._no_int
+            else:
+                dropped = self._confirm_drift(dropped, p, rows, pos_ext)
         # A label no partner can check (its partners are not labeled) for unverified_s while
         # points are left unlabeled: possibly a re-identification that put it on a segment
         # mate's point (LSHN on LANK's), which keeps the rest of the segment from being found.

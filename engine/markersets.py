@@ -118,6 +118,11 @@ class MarkerSet:
         object.__setattr__(self, "variable", tuple(self.variable))
         _validate(self)
 
+    def __reduce__(self):
+        # The aliases' read-only view does not pickle; rebuild (and revalidate) from the fields.
+        return (type(self), (self.name, self.markers, self.segments, dict(self.aliases), self.description,
+                             self.variable))
+
     # -- lookups -----------------------------------------------------------
     @property
     def root(self) -> Segment:

@@ -194,9 +194,9 @@ class PointTracker:
             x = p[rows]
         nv = x.shape[0]
         nt = self._ids.size
-        if nt == nv and nv and self._steady:
-            point_track = self._associate(x)
-            if point_track is not None:
+        if nt and nv:
+            point_track, clear = self._associate(x)
+            if clear and nt == nv and self._steady:
                 # Every steady track continues with one point: update in place.
                 self._vel[point_track] = x - self._pos[point_track]
                 self._pos[point_track] = x
@@ -206,9 +206,6 @@ class PointTracker:
                 out = np.full(n, -1, dtype=np.int64)
                 out[rows] = ids_rows
                 return out
-            point_track = self._associate(x, full=True)
-        elif nt and nv:
-            point_track = self._associate(x, full=True)
         else:
             point_track = np.full(nv, -1, dtype=np.int64)
         matched = point_track >= 0
@@ -269,12 +266,9 @@ class PointTracker:
         out[near] = vel[src[j[near]]]
         return out
 
-    def _associate(self, x: np.ndarray, *, full: bool = False) -> np.ndarray | None:
-        """Track index (into the state arrays) for every point of x, -1 for none.
-
-        Without ``full``, only the fast path is tried: None unless every point
-        clearly continues a track.
-        """
+    def _associate(self, x: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Track index (into the state arrays) for every point of x, -1 for none, and
+        whether every point clearly continued a track (no assignment was needed)."""
         nt, nv = self._ids.size, x.shape[0]
         steady = self._steady
         if steady:
@@ -298,9 +292,7 @@ class PointTracker:
                  & ((d <= lim).sum(axis=0) == 1)
                  & ((d[best_t] <= lim[:, None]).sum(axis=1) == 1))
         if clear.all():
-            return best_t
-        if not full:
-            return None
+            return best_t, True
         if gate is None:
             gate = np.full(nt, self.gate_mm_)
         result = np.where(clear, best_t, -1)
@@ -310,11 +302,11 @@ class PointTracker:
         taken[best_t[clear]] = True
         open_t = np.flatnonzero(~taken)
         if open_t.size == 0:
-            return result
+            return result, False
         sub = d[np.ix_(open_t, open_p)]
         within = sub <= gate[open_t][:, None]
         if not within.any():
-            return result
+            return result, False
         ti, pi = linear_sum_assignment(np.where(within, sub, 1e9))
         ok = within[ti, pi]
         ti, pi = open_t[ti[ok]], open_p[pi[ok]]
@@ -329,4 +321,4 @@ class PointTracker:
             self._missing[ti[~good]] = self.max_missing_frames
             self._steady = False
             logger.debug("tracker: %d ambiguous matches got new ids", int((~good).sum()))
-        return result
+        return result, False

@@ -382,6 +382,76 @@ def test_background_calibration(template, trial, session, monkeypatch):
     assert (run.got[-1] == np.arange(M)).sum() >= 35
 
 
+def _calibrate_on(lab, trial, *, max_frames):
+    f = 0
+    while lab.state == "calibrating" and f < max_frames:
+        lab.push(trial.points_mm[f], t_capture_ns=int(f * 1e9 / RATE))
+        if lab._job is not None:
+            assert lab.wait_calibration(timeout_s=120.0)
+        f += 1
+    return f
+
+
+def test_background_jobs_run_in_a_worker_process(template, trial):
+    # The daemon's worker_process setting: calibration pickled to a spawned interpreter and
+    # back (the template, the buffer, the options and the result all cross the boundary).
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        lab = LiveLabeler(template, executor=pool, refine=False)
+        f = _calibrate_on(lab, trial, max_frames=int(12 * RATE))
+        assert lab.state != "calibrating" and lab.calibration_id
+    run = stream(lab, trial.points_mm[f:f + 60], np.arange(M), rng=np.random.default_rng(3), frame0=f)
+    assert (run.got[-1] == np.arange(M)).sum() >= 38
+
+
+class _CountingExecutor:
+    """Runs jobs on a thread pool, counting them; ``broken`` makes them fail as a dead
+    worker process would (or, with ``"submit"``, refuses them)."""
+
+    def __init__(self, broken=None):
+        from concurrent.futures import ThreadPoolExecutor
+
+        self._pool = ThreadPoolExecutor(max_workers=1)
+        self.submitted = []
+        self.broken = broken
+
+    def submit(self, fn, *args):
+        from concurrent.futures import BrokenExecutor, Future
+
+        self.submitted.append(fn.__name__)
+        if self.broken == "submit":
+            raise BrokenExecutor("the pool is broken")
+        if self.broken == "future":
+            fut = Future()
+            fut.set_exception(BrokenExecutor("a worker died"))
+            return fut
+        return self._pool.submit(fn, *args)
+
+
+@pytest.mark.parametrize("broken", [None, "submit", "future"])
+def test_background_jobs_use_the_executor_or_fall_back_to_a_thread(template, trial, broken, caplog):
+    ex = _CountingExecutor(broken)
+    lab = LiveLabeler(template, executor=ex, refine_first_s=0.5, refine_count=1)
+    f = _calibrate_on(lab, trial, max_frames=int(12 * RATE))
+    assert lab.state != "calibrating"
+    assert ex.submitted[0] == "_run_calibration"
+    if broken:
+        assert "thread" in caplog.text                       # said so, and calibrated anyway
+    first = lab.calibration_id
+    for g in range(f, f + int(2 * RATE)):                        # the refit goes the same way
+        lab.push(trial.points_mm[g], t_capture_ns=int(g * 1e9 / RATE))
+        if lab._refine_job is not None:
+            lab._refine_job.wait(60.0)
+    assert "_run_refit" in ex.submitted and lab.calibration_id != first
+
+
+def test_executor_is_validated(template):
+    with pytest.raises(TypeError, match="executor"):
+        LiveLabeler(template, executor="pool")
+
+
 @pytest.mark.parametrize("kwargs, exc, match", [
     ({"calibration_min_s": 0.0}, ValueError, "calibration_min_s"),
     ({"calibration_min_s": 5.0, "calibration_max_s": 4.0}, ValueError, "calibration_min_s"),

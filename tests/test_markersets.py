@@ -129,6 +129,18 @@ def test_builtin_cmu41_specifics():
         ms.segment("neck")
 
 
+@pytest.mark.parametrize("name", ["cmu41", "pig"])
+def test_marker_sets_pickle(name):
+    # Live calibrations run in a worker process: the marker set crosses it by pickle.
+    import pickle
+
+    ms = builtin_marker_set(name)
+    back = pickle.loads(pickle.dumps(ms))
+    assert back == ms and back.canonical("Subject:RBAK") == ms.canonical("RBAK")
+    with pytest.raises(TypeError):
+        back.aliases["X"] = "Y"                                  # still read-only
+
+
 def test_aliases_and_canonical_names():
     cmu = builtin_marker_set("cmu41")
     pig = builtin_marker_set("pig")

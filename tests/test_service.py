@@ -780,13 +780,18 @@ def test_default_labeler_factory_wiring(monkeypatch):
     config = DaemonConfig(
         model="P,Q", calibration_min_s=1.5, calibration_max_s=4.0, drift_threshold_mm=9.0
     )
+    pool = object()
+    monkeypatch.setattr(service, "worker_pool", lambda: pool)
     kwargs = {"calibration_max_s": 4.0, "calibration_min_s": 1.5, "drift_threshold_mm": 9.0,
-              "defer_checks": True}
+              "defer_checks": True, "executor": pool}
     labeler = service.default_labeler_factory(config)
     assert labeler.markers == ("P", "Q")
     service.default_labeler_factory(config, state={"k": 1})
     assert calls[0] == ("new", ("P", "Q"), kwargs)
     assert calls[1] == ("resume", ("P", "Q"), {"k": 1}, kwargs)
+    del kwargs["executor"]
+    service.default_labeler_factory(config.replace(worker_process=False))
+    assert calls[-1] == ("new", ("P", "Q"), kwargs)
     with pytest.raises(LabelerLoadError, match="unknown model 'missing'"):
         service.default_labeler_factory(DaemonConfig(model="missing"))
 
