@@ -72,7 +72,7 @@ from scipy.spatial.distance import cdist
 from .labeler import LabelingError, LabelOptions, label_trial
 from .stats import distance_std
 from .subject import SubjectModel
-from .rigid import procrustes_mean
+from .rigid import apply_transform, fit_transform, procrustes_mean
 from .template import Template, build_template
 from .tracking import DEFAULT_RATE_HZ, PointTracker
 
@@ -356,6 +356,47 @@ def _weighted_mean_shape(x: np.ndarray, weight: np.ndarray, *, n_iter: int = 4) 
     return ref - np.nanmean(ref, axis=0)
 
 
+_TEMPLATE_STD_MM = 5.0  # partner-distance std assumed for a marker placed from the template
+
+
+def _template_prediction(template: Template, k: int, frames_mm: np.ndarray, seen: np.ndarray,
+                         min_frames: int):
+    """Partners and local shape of marker k from its template segment: the segment's other
+    markers as the subject shows them (their mean shape over ``frames_mm``, (F, n_markers, 3)),
+    k where the template puts it relative to them (similarity fit).  None without three
+    such markers seen in ``min_frames`` frames together."""
+    ms = template.marker_set
+    name = ms.markers[k]
+    best = None
+    for seg in ms.segments:
+        if name not in seg.markers:
+            continue
+        sm = template.segments[seg.name]
+        idx = list(ms.segment_indices(seg.name))
+        a_k = idx.index(k)
+        if not sm.present[a_k]:
+            continue
+        others = [(a, j) for a, j in enumerate(idx) if j != k and sm.present[a] and seen[j] >= min_frames]
+        if len(others) >= 3 and (best is None or len(others) > len(best[1])):
+            best = (sm, others, a_k)
+    if best is None:
+        return None
+    sm, others, a_k = best
+    js = [j for _, j in others]
+    sub = frames_mm[:, js]
+    full = ~np.isnan(sub[..., 0]).any(axis=1)
+    if full.sum() < min_frames:
+        return None
+    subject = procrustes_mean(sub[full])
+    if np.isnan(subject).any():
+        return None
+    r, t, sc, _ = fit_transform(sm.shape_mm[[a for a, _ in others]], subject, scale=True)
+    if not np.isfinite(sc):
+        return None
+    own = apply_transform(r, t, sc, sm.shape_mm[a_k][None])[0]
+    return js, np.vstack([own, subject])
+
+
 class _Predictor:
     """Every marker predicted from a few partners, batched over markers (and frames).
 
@@ -420,11 +461,15 @@ class _Predictor:
     @classmethod
     def fit(cls, points_mm: np.ndarray, model: SubjectModel, *, segments=(), max_partners: int = 8,
             max_std_mm: float = 40.0, min_frames: int = 10, max_frames: int = 400,
-            shape_frames: int = 150) -> "_Predictor":
+            shape_frames: int = 150, template: Template | None = None) -> "_Predictor":
         """Fit from labeled frames (F, n_markers, 3), NaN = missing.
 
         ``segments``: marker index tuples of the marker set's rigid segments;
-        their subject-specific shapes anchor re-identification.
+        their subject-specific shapes anchor re-identification.  ``template``:
+        a marker with too little data of its own (never seen during the
+        calibration window) is predicted from its template segment, placed
+        on the subject's own shape of the segment's other markers, so that it
+        can be found when it shows up (a refit then learns it from data).
         """
         p = np.asarray(points_mm, dtype=float)
         m = p.shape[1]
@@ -446,9 +491,25 @@ class _Predictor:
             means.append([])
             stds.append([])
 
+        qs = q[np.unique(np.linspace(0, q.shape[0] - 1, min(q.shape[0], shape_frames)).round().astype(int))]
+
+        def from_template(k) -> bool:
+            fb = None if template is None else _template_prediction(template, k, qs, seen, min_frames)
+            if fb is None:
+                none()
+                return False
+            js, loc = fb
+            partners.append(js)
+            local.append(loc)
+            weight.append(np.ones(len(js)))
+            dist = np.linalg.norm(loc[1:] - loc[0], axis=1)
+            means.append(dist)
+            stds.append(np.full(len(js), _TEMPLATE_STD_MM))
+            return True
+
         for k in range(m):
             if seen[k] < min_frames:
-                none()
+                from_template(k)
                 continue
             first = [int(j) for j in model.partners[k] if np.isfinite(sd[k, j])] if k < model.n_markers else []
             order = [int(j) for j in np.argsort(sd[k]) if np.isfinite(sd[k, j]) and sd[k, j] <= max_std_mm
@@ -456,11 +517,10 @@ class _Predictor:
             cand = (first + order)[:max_partners]
             cand = [cand[i] for i in np.argsort(sd[k, cand], kind="stable")]
             if len(cand) < 3:
-                none()
+                from_template(k)
                 continue
             s = sd[k, cand]
             w = 1.0 / (s + 1.0) ** 2
-            qs = q[np.unique(np.linspace(0, q.shape[0] - 1, min(q.shape[0], shape_frames)).round().astype(int))]
             shape = _weighted_mean_shape(qs[:, [k] + cand], np.concatenate([[w.max()], w]), n_iter=3)
             keep = ~np.isnan(shape[1:, 0])
             if np.isnan(shape[0, 0]) or keep.sum() < 3:
@@ -472,7 +532,6 @@ class _Predictor:
             weight.append(w[keep] / w[keep].max())
             means.append(mu[k, cand])
             stds.append(s[keep])
-        qs = q[np.unique(np.linspace(0, q.shape[0] - 1, min(q.shape[0], shape_frames)).round().astype(int))]
         groups = []
         for seg in segments:
             idx = [int(k) for k in seg if seen[k] >= min_frames]
@@ -1026,7 +1085,7 @@ def _run_calibration(points_mm: np.ndarray, track_ids: np.ndarray, template: Tem
         raise LabelingError(f"the subject model predicts {int(model.can_predict().sum())} of the {m} markers, "
                             f"expected at least {need}")
     subject = build_template(lab, marker_set=template.marker_set, source="live calibration")
-    pred = _Predictor.fit(lab, model, segments=_segments(template))
+    pred = _Predictor.fit(lab, model, segments=_segments(template), template=template)
     thr, gate = _thresholds(pred, lab, drift_threshold_mm, opts)
     # Label the tracks: every marker takes the track it was on in the last frame it was seen.
     marker_track = np.full(m, -1, dtype=np.int64)
@@ -1054,9 +1113,9 @@ def _segments(template: Template) -> list[tuple[int, ...]]:
 
 
 def _run_refit(points_mm: np.ndarray, model: SubjectModel, segments, drift_threshold_mm: float,
-               opts: LiveOptions):
+               opts: LiveOptions, template: Template | None = None):
     """Refit the per-frame predictor on labeled frames (may run in a worker thread)."""
-    pred = _Predictor.fit(points_mm, model, segments=segments)
+    pred = _Predictor.fit(points_mm, model, segments=segments, template=template)
     thr, gate = _thresholds(pred, points_mm, drift_threshold_mm, opts)
     return pred, thr, gate
 
@@ -1765,7 +1824,7 @@ class LiveLabeler:
             return
         self._refits_left -= 1
         args = (self._res_frames[: self._res_fill].astype(float), self._cal.model, _segments(self.template),
-                self.drift_threshold_mm, o)
+                self.drift_threshold_mm, o, self.template)
         if o.background:
             self._refine_job = _Job(_run_refit, args, self._executor)
             return

@@ -382,6 +382,22 @@ def test_background_calibration(template, trial, session, monkeypatch):
     assert (run.got[-1] == np.arange(M)).sum() >= 35
 
 
+def test_marker_hidden_during_calibration_is_found_when_it_shows_up(template, trial):
+    # RHEE is not seen until after calibration: its predictor comes from the template's foot
+    # (placed on the subject's own ANK/TOE/MT5), so it is labeled when it appears.
+    k = template.markers.index("RHEE")
+    p = trial.points_mm[: int(16 * RATE)].copy()
+    hidden = int(10 * RATE)
+    p[:hidden, k] = np.nan
+    lab = LiveLabeler(template, background=False, refine=False)
+    run = stream(lab, p, np.arange(M), rng=np.random.default_rng(5))
+    assert run.labeling[hidden - 1]                             # calibrated without RHEE
+    after = slice(hidden + int(0.5 * RATE), None)
+    assert run.visible[after, k].all()
+    assert (run.got[after, k] == k).mean() >= 0.95
+    assert ((run.got[after] >= 0) & (run.got[after] != np.arange(M))).sum() == 0
+
+
 def _calibrate_on(lab, trial, *, max_frames):
     f = 0
     while lab.state == "calibrating" and f < max_frames:
