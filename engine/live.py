@@ -1997,6 +1997,11 @@ class LiveLabeler:
         return FrameLabels(positions, index.astype(np.int32), conf, self.state, int(rows.size - n_seen))
 
     def _verify_rigid(self, p, rows, vids, mk_rows, index, pos_ext, frame, *, res=None) -> None:
+        """The periodic check of the frame's labels (updates the arrays in place)."""
+        self._verify_labeled(p, rows, vids, mk_rows, index, pos_ext, frame, res=res)
+        self._reassign_missing(p, rows, vids, mk_rows, index, pos_ext, frame)
+
+    def _verify_labeled(self, p, rows, vids, mk_rows, index, pos_ext, frame, *, res=None) -> None:
         """Every labeled marker against its rigid prediction: a marker whose prediction lands
         on another point (much closer than its own) is swapped with that point's marker when
         that one's prediction lands on it in turn, else unlabeled (the matching then gives it
@@ -2064,6 +2069,67 @@ class LiveLabeler:
             mk_rows[np.isin(mk_rows, dk)] = -1
             index[dk] = -1
             pos_ext[dk] = np.nan
+
+    def _reassign_missing(self, p, rows, vids, mk_rows, index, pos_ext, frame) -> None:
+        """A missing marker j whose rigid prediction lands on the point of a labeled marker k
+        (well inside j's gate), while an unlabeled point is much nearer to k's prediction
+        than k's point: k moves to that point and j takes k's.
+
+        What the rigid check cannot see when k is a loose marker that fits its partners
+        anyway: LTOE on LMT5's point (10 mm away in a fast-moving foot) keeps LMT5, which
+        its rigid foot predicts to within a few mm, out of the frame for good.
+        """
+        pred = self._pred
+        unl = np.flatnonzero(mk_rows < 0)
+        missing = np.flatnonzero((index < 0) & pred.can)
+        if unl.size == 0 or missing.size == 0:
+            return
+        pj = pred.predict(pos_ext, missing)
+        ok = np.isfinite(pj[:, 0])
+        if not ok.any():
+            return
+        missing, pj = missing[ok], pj[ok]
+        d = cdist(pj, p[rows])                                        # (J, n_valid)
+        near = d.argmin(axis=1)
+        dj = d[np.arange(missing.size), near]
+        owner = mk_rows[near]
+        cand = np.flatnonzero((owner >= 0) & (dj <= 0.5 * self._gate[missing]))
+        if cand.size == 0:
+            return
+        ks = owner[cand]
+        pk = pred.predict(pos_ext, ks)
+        moved = False
+        taken: set[int] = set()
+        for c, k, pkk in zip(cand.tolist(), ks.tolist(), pk):
+            j = int(missing[c])
+            if not np.isfinite(pkk[0]) or k in taken or j in taken:
+                continue
+            ek = float(np.linalg.norm(pkk - pos_ext[k]))
+            du = np.linalg.norm(p[rows[unl]] - pkk, axis=1)
+            u = int(np.argmin(du))
+            if not (du[u] <= self._gate[k] and du[u] < 0.5 * ek and dj[c] < 0.5 * ek):
+                continue
+            q, ru = int(near[c]), int(unl[u])                          # positions in rows
+            self._marker_track[j] = self._marker_track[k]
+            self._marker_track[k] = vids[ru]
+            index[j], index[k] = rows[q], rows[ru]
+            pos_ext[j], pos_ext[k] = p[rows[q]], p[rows[ru]]
+            mk_rows[q], mk_rows[ru] = j, k
+            unl = unl[unl != ru]
+            self._res_base[[j, k]] = np.nan
+            self._bad_count[[j, k]] = 0
+            self._blacklist[(int(vids[q]), k)] = frame + self._frames_for(self.options.rematch_timeout_s)
+            taken.update((j, k))
+            moved = True
+            self._events.append({"frame": int(frame), "segment": self._segment_of[j],
+                                 "markers": [self.markers[k], self.markers[j]], "kind": "swap",
+                                 "residual_mm": ek})
+            logger.debug("live labeler: frame %d: %s moved off %s's point", frame, self.markers[k],
+                         self.markers[j])
+            if unl.size == 0:
+                break
+        if moved:
+            self._rebuild_lookup()
 
     def _confirm_drift(self, dropped, p, rows, pos_ext):
         """Of the markers that misfit their partners, those that their rigid prediction does

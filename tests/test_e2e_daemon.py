@@ -40,6 +40,7 @@ If a target is missed the assertion stays and says by how much.
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
 
 import numpy as np
@@ -247,7 +248,8 @@ def _check_calibration(log: LabelsLog, start: int) -> None:
     first = log.first_labeling_frame
     assert first is not None, "the daemon never left 'calibrating'"
     states = log.states_of(start, first)
-    assert set(states) == {"calibrating"}
+    assert set(states) == {"calibrating"}, (
+        f"states before the first labeled frame {first}: {collections.Counter(states)}")
     stream_s = (first - start) / RATE_HZ
     wall_s = log.first_labeling_wall_s - log.first_message_wall_s
     text = (f"first labeling message at frame {first}: {stream_s:.1f} s of stream, target "
