@@ -1960,8 +1960,8 @@ class LiveLabeler:
                 self._start_calibrating()
                 return FrameLabels(self._none_pos, self._none_idx, self._none_conf, "calibrating",
                                    int(rows.size))
-        elif (frame >= self._next_extend and rows.size - n_seen >= 3
-              and self._pred.n_can - n_seen >= 3 and not self._need_reid):
+        elif (frame >= self._next_extend_now(index, rows.size - n_seen, frame)
+              and rows.size - n_seen >= 1 and self._pred.n_can - n_seen >= 1 and not self._need_reid):
             # Markers (a whole limb, say) that no labeled partner can predict: look for their
             # segments among the unlabeled points (4-10 ms: deferred with defer_checks).
             if o.defer_checks:
@@ -2274,12 +2274,21 @@ class LiveLabeler:
             return r, c
         return np.concatenate([r, add_r]).astype(np.intp), np.concatenate([c, add_c]).astype(np.intp)
 
+    def _next_extend_now(self, index: np.ndarray, n_unlabeled: int, frame: int) -> int:
+        """The frame from which the search for missing segments may run: at once when labeled
+        markers were just lost while points are unlabeled (tracks broken together, e.g. a limb
+        that changed direction abruptly), else as scheduled by :meth:`_extend_done`."""
+        if n_unlabeled and self._prev is not None and np.any((index < 0) & ~np.isnan(self._prev[:, 0])):
+            self._next_extend = min(self._next_extend, frame)
+            self._extend_interval = self._frames_for(self.options.extend_interval_s)
+        return self._next_extend
+
     def _extend_done(self, got: np.ndarray, frame: int) -> None:
-        """Next extension attempt: soon after a success, backing off (up to 8 times the
-        interval) while nothing is found."""
+        """Next extension attempt: a few frames after a success (what it found anchors more),
+        backing off from ``extend_interval_s`` (up to 8 times it) while nothing is found."""
         o = self.options
         if got.size:
-            self._extend_interval = self._frames_for(o.extend_interval_s)
+            self._extend_interval = max(1, self._frames_for(o.extend_interval_s) // 8)
         else:
             self._extend_interval = min(2 * self._extend_interval, self._frames_for(8 * o.extend_interval_s))
         self._next_extend = frame + self._extend_interval
