@@ -1132,11 +1132,13 @@ class _Job:
         self._result = None
         self._error: BaseException | None = None
         self._done = threading.Event()
+        self.executor_broken = False  # the labeler then stops using it
         if executor is not None:
             try:
                 self._future = executor.submit(fn, *args)
             except (BrokenExecutor, RuntimeError) as exc:
-                logger.warning("live labeler: background executor unusable (%r); using a thread", exc)
+                self.executor_broken = True
+                logger.warning("live labeler: background executor unusable (%r); using threads", exc)
         if self._future is None:
             self._start_thread()
 
@@ -1162,7 +1164,9 @@ class _Job:
         self._future = None
         exc = fut.exception()
         if isinstance(exc, BrokenExecutor):
-            logger.warning("live labeler: background worker died (%r); running the job in a thread", exc)
+            self.executor_broken = True
+            logger.warning("live labeler: background worker died (%r); running the job (and the next "
+                           "ones) in threads", exc)
             self._start_thread()
             return False
         self._result, self._error = (None, exc) if exc is not None else (fut.result(), None)
@@ -1687,7 +1691,7 @@ class LiveLabeler:
     def _calibration_step(self, p: np.ndarray, tids: np.ndarray, frame: int) -> None:
         o = self.options
         job = self._job
-        if job is not None and job.done():
+        if job is not None and self._job_done(job):
             self._job = None
             self._finish(job.result, job.error)
             if self.state != "calibrating":
@@ -1721,12 +1725,20 @@ class LiveLabeler:
         logger.info("live labeler: calibrating on %d frames (%d tracks)", points.shape[0], points.shape[1])
         if o.background:
             self._job = _Job(_run_calibration, args, self._executor)
+            self._job_done(self._job, poll=False)
             return
         try:
             result, error = _run_calibration(*args), None
         except (ValueError, np.linalg.LinAlgError) as exc:
             result, error = None, exc
         self._finish(result, error)
+
+    def _job_done(self, job: _Job, *, poll: bool = True) -> bool:
+        """Whether a background job finished; stops using an executor the job found broken."""
+        done = job.done() if poll else False
+        if job.executor_broken and self._executor is not None:
+            self._executor = None
+        return done
 
     def _finish(self, result: _Calibration | None, error: BaseException | None) -> None:
         if error is not None:
@@ -1798,7 +1810,7 @@ class LiveLabeler:
         o = self.options
         self._labeled_frames += 1
         job = self._refine_job
-        if job is not None and job.done():
+        if job is not None and self._job_done(job):
             self._refine_job = None
             if job.error is not None:
                 if not isinstance(job.error, (ValueError, np.linalg.LinAlgError)):
@@ -1827,6 +1839,7 @@ class LiveLabeler:
                 self.drift_threshold_mm, o, self.template)
         if o.background:
             self._refine_job = _Job(_run_refit, args, self._executor)
+            self._job_done(self._refine_job, poll=False)
             return
         try:
             result = _run_refit(*args)

@@ -455,12 +455,14 @@ def test_background_jobs_use_the_executor_or_fall_back_to_a_thread(template, tri
     assert ex.submitted[0] == "_run_calibration"
     if broken:
         assert "thread" in caplog.text                       # said so, and calibrated anyway
+        assert lab._executor is None                          # and stopped using it
     first = lab.calibration_id
     for g in range(f, f + int(2 * RATE)):                        # the refit goes the same way
         lab.push(trial.points_mm[g], t_capture_ns=int(g * 1e9 / RATE))
         if lab._refine_job is not None:
             lab._refine_job.wait(60.0)
-    assert "_run_refit" in ex.submitted and lab.calibration_id != first
+    assert lab.calibration_id != first
+    assert ("_run_refit" in ex.submitted) == (broken is None)
 
 
 def test_executor_is_validated(template):
