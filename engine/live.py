@@ -206,6 +206,15 @@ class LiveOptions:
         subject is in view, the labeler calibrates afresh.
     max_drift_events : int
         Drift events kept (oldest dropped first).
+    relabel_after_s : float
+        When markers stay missing this long while points stay unlabeled (a
+        limb the per-frame search cannot find, e.g. after a restart in an
+        unusual pose), the last ``relabel_window_s`` seconds of tracks are
+        labeled offline against the subject's own template in the
+        background (as a calibration is); the tracks it labels take their
+        labels when it agrees with the labels in use.  0 disables it.
+    relabel_window_s : float
+        Stream kept for that, seconds.
     refine : bool
         Keep learning the subject while labeling: a uniform sample of the
         labeled frames (calibration frames included) refits the per-frame
@@ -260,6 +269,8 @@ class LiveOptions:
     unverified_s: float = 0.5
     reid_interval_s: float = 0.05
     extend_interval_s: float = 0.25
+    relabel_after_s: float = 0.1
+    relabel_window_s: float = 0.4
     reid_min_points: int = 6
     reid_min_fraction: float = 0.4
     reid_timeout_s: float = 30.0
@@ -1112,6 +1123,14 @@ def _segments(template: Template) -> list[tuple[int, ...]]:
     return [ms.segment_indices(s.name) for s in ms.segments]
 
 
+def _run_relabel(points_mm: np.ndarray, track_ids: np.ndarray, template: Template,
+                 rate_hz: float) -> dict[int, int]:
+    """Track id -> marker for a buffer of tracked frames, labeled offline against the
+    subject's template (may run in a worker); raises LabelingError when it cannot."""
+    res = label_trial(points_mm, template, rate_hz=rate_hz, options=LabelOptions(assign_fragments=False))
+    return _track_labels(res.assignment, track_ids)
+
+
 def _run_refit(points_mm: np.ndarray, model: SubjectModel, segments, drift_threshold_mm: float,
                opts: LiveOptions, template: Template | None = None):
     """Refit the per-frame predictor on labeled frames (may run in a worker thread)."""
@@ -1778,6 +1797,11 @@ class LiveLabeler:
         self._next_refine = self._refine_interval
         self._refits_left = o.refine_count
         self._sample_stride = max(1, int(round(self.rate_hz_ / 30.0)))
+        self._recent = _Buffer(max(2, self._frames_for(o.relabel_window_s) // self._decimation))
+        self._recent_count = 0
+        self._relabel_job: _Job | None = None
+        self._stuck_since = -1
+        self._next_relabel = 0
         if cal.labeled_mm is not None and cal.labeled_mm.shape[0]:
             f = cal.labeled_mm.shape[0]
             take = np.unique(np.linspace(0, f - 1, min(f, o.refine_frames // 2)).round().astype(int))
@@ -1847,6 +1871,86 @@ class LiveLabeler:
             logger.info("live labeler: refit failed (%s); keeping the current predictor", exc)
             return
         self._take_refit(*result)
+
+    def _relabel_step(self, p: np.ndarray, tids: np.ndarray, rows: np.ndarray, n_seen: int,
+                      frame: int) -> None:
+        """Keep the recent tracks; label them offline when markers stay missing (see
+        ``relabel_after_s``), and adopt what that labeling agrees on."""
+        o = self.options
+        self._recent_count += 1
+        if (self._recent_count - 1) % self._decimation == 0:
+            self._recent.append(tids[rows], p[rows].copy())
+        job = self._relabel_job
+        if job is not None:
+            if self._job_done(job):
+                self._relabel_job = None
+                if job.error is None:
+                    self._adopt_relabel(job.result, frame)
+                elif isinstance(job.error, (ValueError, np.linalg.LinAlgError)):
+                    logger.debug("live labeler: relabeling the recent tracks failed: %s", job.error)
+                else:
+                    raise job.error
+            return
+        stuck = rows.size - n_seen >= 3 and self._pred.n_can - n_seen >= 3
+        if not stuck:
+            self._stuck_since = -1
+            return
+        if self._stuck_since < 0:
+            self._stuck_since = frame
+        if (frame - self._stuck_since < self._frames_for(o.relabel_after_s) or frame < self._next_relabel
+                or len(self._recent) < self._recent.frames.maxlen // 2):
+            return
+        self._next_relabel = frame + 2 * self._frames_for(o.relabel_window_s)
+        points, col_ids = self._recent.dense()
+        template = self._cal.subject_template if self._cal.subject_template is not None else self.template
+        args = (points, col_ids, template, self.rate_hz_ / self._decimation)
+        logger.info("live labeler: markers missing for %.1f s; labeling the last %d frames again",
+                    (frame - self._stuck_since) / self.rate_hz_, points.shape[0])
+        if o.background:
+            self._relabel_job = _Job(_run_relabel, args, self._executor)
+            self._job_done(self._relabel_job, poll=False)
+            return
+        try:
+            result = _run_relabel(*args)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            logger.debug("live labeler: relabeling the recent tracks failed: %s", exc)
+            return
+        self._adopt_relabel(result, frame)
+
+    def _adopt_relabel(self, tracks: dict[int, int], frame: int) -> None:
+        """Give missing markers the tracks an offline relabeling found for them, when it
+        agrees with the labels in use on (nearly) every track both have; the few labels it
+        contradicts (single-frame guesses, e.g. a shank marker taken on the ankle's point)
+        are given up for its own."""
+        current = {int(t): int(k) for k, t in enumerate(self._marker_track) if t >= 0}
+        common = [t for t in tracks if t in current]
+        agree = sum(tracks[t] == current[t] for t in common)
+        if len(common) < 6 or agree < 0.9 * len(common):
+            logger.info("live labeler: relabeling agrees on %d of %d labeled tracks; not used",
+                        agree, len(common))
+            return
+        dropped = []
+        for t in common:
+            if tracks[t] != current[t]:
+                self._marker_track[current[t]] = -1
+                dropped.append(current[t])
+                del current[t]
+        taken = set(current)
+        new = []
+        for t, k in tracks.items():
+            if t in taken or self._marker_track[k] >= 0 or not self._pred.can[k]:
+                continue
+            if self._blacklist.get((int(t), int(k)), -1) >= frame:
+                continue
+            self._marker_track[k] = t
+            taken.add(t)
+            new.append(k)
+        if new or dropped:
+            self._rebuild_lookup()
+            self._force_match = True
+            logger.info("live labeler: relabeling found %s (gave up %s)",
+                        ",".join(self.markers[k] for k in sorted(new)) or "none",
+                        ",".join(self.markers[k] for k in sorted(dropped)) or "none")
 
     def _take_refit(self, pred: _Predictor, thr: np.ndarray, gate: np.ndarray) -> None:
         self._cal = replace(self._cal, predictor=pred, threshold_mm=thr, gate_mm=gate)
@@ -2000,6 +2104,8 @@ class LiveLabeler:
         positions = pos.astype(np.float32)
         if o.refine:
             self._refine_step(positions, n_seen)
+        if o.relabel_after_s > 0:
+            self._relabel_step(p, tids, rows, n_seen, frame)
         if self._rematch:
             for k in [k for k, until in self._rematch.items() if seen[k] or frame > until]:
                 del self._rematch[k]
