@@ -31,9 +31,11 @@ heel taken for the ankle) loses when its children fail to fit.
 from __future__ import annotations
 
 import logging
+from operator import itemgetter
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ._util import quiet_nan
 
@@ -123,6 +125,13 @@ class MatchOptions:
         reference, and the most consistent labeling kept.
     use_kdtree : bool
         Generate correspondences with the local k-d tree (the paper's method).
+    cache_results : int
+        Hypotheses kept per cached segment match.
+    scale_step : float
+        The subject scale a root hypothesis gives its subtree is rounded to
+        this step in log scale (0.005 = 0.5 %), so that root hypotheses with
+        nearly the same scale share their subtrees' segment matches; 0 keeps
+        it exact.
     """
 
     rigid_tol_mm: float = 30.0
@@ -162,6 +171,7 @@ class MatchOptions:
     branch_trunk: int = 3
     branch_gap: float = 8.0
     cache_results: int = 12
+    scale_step: float = 0.005
     scale_prior_rel: float = 0.3
     scale_prior_weight: float = 2.0
     mirror_weight: float = 1.0
@@ -219,6 +229,26 @@ class ArticulatedMatch:
     score: float = np.inf
 
 
+def _hyp_array(hyps):
+    """Hypotheses (dicts template index -> track, -1 missing) as an array.
+
+    Returns the sorted template indices (keys of any hypothesis) and an int
+    array of shape (n_hyps, n_keys): the track, -1 missing, -2 not a key of
+    that hypothesis.
+    """
+    keys = sorted(set().union(*hyps))
+    if all(len(h) == len(keys) for h in hyps):
+        get = itemgetter(*keys)
+        rows = [get(h) for h in hyps] if len(keys) > 1 else [(get(h),) for h in hyps]
+        return keys, np.array(rows, dtype=np.intp).reshape(len(hyps), len(keys))
+    out = np.full((len(hyps), len(keys)), -2, dtype=np.intp)
+    col = {k: c for c, k in enumerate(keys)}
+    for r, h in enumerate(hyps):
+        for k, v in h.items():
+            out[r, col[k]] = v
+    return keys, out
+
+
 def _rho(z2):
     return np.log1p(z2)
 
@@ -235,6 +265,9 @@ class _Matcher:
         self.o = opts
         self.n_tracks = samples.shape[1]
         self.cluster = cluster_labels
+        if cluster_labels is not None:
+            # Cluster labels as codes 0..C-1 (any label, -1 included, is one category).
+            self._cluster_code = np.unique(np.asarray(cluster_labels), return_inverse=True)[1].ravel()
         self.variable = np.array([m in set(self.ms.variable) for m in self.ms.markers])
         self._kdtrees = {}
         self._cache = {}
@@ -325,15 +358,24 @@ class _Matcher:
         bm = self.t.body_mean_mm
         ok = ~np.isnan(bm[:, 0])
         pred = apply_transform(r, t, s, bm[ok])          # (H, n_s, k, 3)
-        out = np.empty(pred.shape[0])
         sig0 = np.maximum(np.linalg.norm(self.t.body_std_mm[ok], axis=1), 40.0)
-        xs = self.x
-        for hh in range(pred.shape[0]):
-            d = np.linalg.norm(pred[hh][:, :, None, :] - xs[:, None, :, :], axis=-1)
-            dmin = np.min(np.where(np.isnan(d), np.inf, d), axis=2)
-            z2 = np.minimum((dmin / (sig0[None] * s[hh][:, None])) ** 2, 25.0)
-            with np.errstate(invalid="ignore"):
-                out[hh] = float(np.nanmean(_rho(z2)))
+        # Distance of every predicted point to the nearest track in its frame (a k-d tree
+        # per sample frame); inf where the frame has no point, NaN where no prediction.
+        dmin = np.full(pred.shape[:3], np.nan)
+        for f in range(self.x.shape[0]):
+            xf = self.x[f]
+            xf = xf[~np.isnan(xf).any(axis=1)]
+            q = pred[:, f].reshape(-1, 3)
+            good = ~np.isnan(q).any(axis=1)
+            d = np.full(q.shape[0], np.nan)
+            if xf.shape[0]:
+                d[good] = cKDTree(xf).query(q[good])[0]
+            else:
+                d[good] = np.inf
+            dmin[:, f] = d.reshape(pred.shape[0], -1)
+        z2 = np.minimum((dmin / (sig0[None, None] * s[:, :, None])) ** 2, 25.0)
+        with np.errstate(invalid="ignore"):
+            out = np.nanmean(_rho(z2).reshape(pred.shape[0], -1), axis=1)
         return np.where(np.isnan(out), 10.0, out)
 
     def _body_placement(self, midx):
@@ -505,7 +547,7 @@ class _Matcher:
         return [{idx[a]: trs[p[a]] for a in range(len(idx))} for p in perms]
 
     # ---- one segment --------------------------------------------------------
-    def match_segment(self, seg_name, marker_track, track_marker, scale, *, root=False):
+    def match_segment(self, seg_name, marker_track, track_marker, scale, *, root=False, need=None):
         """Best few hypotheses for one segment given a partial labeling.
 
         Results depend on the labels of the segment's own, context, parent and
@@ -516,10 +558,13 @@ class _Matcher:
         sm = self.t.segments[seg_name]
         seg = self.ms.segment(seg_name)
         midx = np.array(self.ms.segment_indices(seg_name))
-        related = set(midx) | set(self.ms.segment_indices(self.ms.root.name))
+        related = set(midx)
         for other in (sm.context, seg.parent):
             if other:
                 related |= set(self.ms.segment_indices(other))
+        if root or not self._context_labeled(sm.context, marker_track):
+            # The root frame stands in for a context that is not labeled (see _match_segment).
+            related |= set(self.ms.segment_indices(self.ms.root.name))
         related = sorted(related)
         key = (seg_name, tuple(marker_track[related]), scale,
                tuple(sorted(self.mirror_ref.get(seg_name, {}).items())))
@@ -536,10 +581,17 @@ class _Matcher:
         if not used:
             return results
         kept = [r for r in results if not (set(r.tracks.values()) - rel_tracks) & used]
-        need = max(self.o.branch, self.o.branch_trunk)
+        need = need or max(self.o.branch, self.o.branch_trunk)
         if len(kept) >= min(need, len(results)) and kept:
             return kept
         return self._match_segment(seg_name, sm, midx, marker_track, track_marker, scale, root)
+
+    def _context_labeled(self, context, marker_track) -> bool:
+        """Whether segment_frames(context) has a pose: >= 3 of its present markers labeled."""
+        if not context:
+            return False
+        idx = np.array(self.ms.segment_indices(context))
+        return int(((marker_track[idx] >= 0) & self.t.segments[context].present).sum()) >= 3
 
     def _match_segment(self, seg_name, sm, midx, marker_track, track_marker, scale, root, n_results=None):
         o = self.o
@@ -554,6 +606,7 @@ class _Matcher:
             return fail
         unl = np.flatnonzero(track_marker < 0)
         self._unlabeled = set(unl.tolist())
+        self._unlabeled_mask = track_marker < 0
         tol = o.root_rigid_tol_mm if root else o.rigid_tol_mm
         if anchors:
             a_tr = np.array([j for _, j in anchors])
@@ -596,7 +649,9 @@ class _Matcher:
             else:
                 hyps = self._search(order, cands, anchors, allowed, allow_missing, missable,
                                     limit=o.max_hypotheses_root if root else o.max_hypotheses)
-            hyps = [h for h in hyps if sum(v >= 0 for v in h.values()) >= min(m_total, 2)]
+            if hyps:
+                n_assigned = (_hyp_array(hyps)[1] >= 0).sum(axis=1)
+                hyps = [hyps[r] for r in np.flatnonzero(n_assigned >= min(m_total, 2))]
             if root:
                 hyps = [h for h in hyps if self._root_ratio_ok(sm, var, h)]
             if hyps:
@@ -688,8 +743,12 @@ class _Matcher:
             if not self.ms.children(sm.name) and self._unlabeled is not None:
                 # A leaf segment should explain its rigid cluster: tracks of the cluster left
                 # over are extra points (a head model's surface points beside the head markers).
-                left = np.array([len(set(np.flatnonzero(np.isin(self.cluster, np.unique(self.cluster[row]))))
-                                     & self._unlabeled - set(row.tolist())) for row in allt])
+                # Per row: unlabeled tracks in the row's clusters, not in the row.
+                code = self._cluster_code
+                in_cl = np.zeros((allt.shape[0], code.max() + 1), dtype=bool)
+                in_cl[np.arange(allt.shape[0])[:, None], code[allt]] = True
+                unl = self._unlabeled_mask
+                left = (in_cl[:, code] & unl[None]).sum(axis=1) - unl[allt].sum(axis=1)
                 total = total + o.leftover_weight * np.minimum(left, 6)
         ref = self.mirror_ref.get(sm.name)
         if ref:
@@ -717,20 +776,24 @@ class _Matcher:
         full per-frame similarity fit, side cue and (root) whole-body fit.
         """
         o = self.o
-        groups = {}
-        for h in hyps:
-            idx = tuple(sorted(i for i in h if h[i] >= 0))
-            groups.setdefault(idx, []).append(h)
+        keys, a_all = _hyp_array(hyps)
+        pen = np.array([o.missing_penalty_variable if var[i] else o.missing_penalty for i in keys])
+        missing_all = ((a_all == -1) * pen).sum(axis=1)
+        assigned = a_all >= 0
+        # Hypotheses grouped by the template markers they assign, groups in order of appearance.
+        code = assigned @ (1 << np.arange(len(keys), dtype=np.int64))
+        _, first, inv = np.unique(code, return_index=True, return_inverse=True)
         pre = []
-        for idx, hs in groups.items():
+        for g in np.argsort(first, kind="stable"):
+            rows = np.flatnonzero(inv.ravel() == g)
+            pattern = assigned[rows[0]]
+            idx = tuple(int(k) for k, p in zip(keys, pattern) if p)
             idx_l = list(idx)
-            trs = np.array([[h[i] for i in idx_l] for h in hs], dtype=int)
-            missing_pen = np.array([sum(o.missing_penalty_variable if var[i] else o.missing_penalty
-                                        for i in h if h[i] < 0) for h in hs], dtype=float)
-            base, proxy = self._cheap_costs(sm, var, idx_l, trs, place, anchor_tracks, scale, missing_pen,
+            trs = a_all[np.ix_(rows, np.flatnonzero(pattern))]
+            base, proxy = self._cheap_costs(sm, var, idx_l, trs, place, anchor_tracks, scale, missing_all[rows],
                                             free_scale=root)
-            for a in range(len(hs)):
-                pre.append((float(base[a] + proxy[a]), float(base[a]), idx, a, hs[a]))
+            for a, row in enumerate(rows):
+                pre.append((float(base[a] + proxy[a]), float(base[a]), idx, a, hyps[row]))
         pre.sort(key=lambda z: z[0])
         keep = pre[:o.full_score_root if root else o.full_score]
         groups2 = {}
@@ -838,22 +901,32 @@ def _commit(mt, template, seg, res, state, root):
         else:
             # The cloud's size is off (points that are not markers inflate it): trust the root.
             scale = s_root
+        # On a grid (scale_step): root hypotheses that differ in a marker or two then give
+        # their subtrees the same scale, and the segment matches below are shared (cached).
+        step = mt.o.scale_step
+        if step > 0:
+            scale = float(np.exp(np.round(np.log(scale) / step) * step))
     return tm, tc, mk, scale
 
 
-def _solve(mt, template, seg_name, state, depth):
+def _solve(mt, template, seg_name, state, depth, budget=np.inf):
     """Best labeling of the subtree rooted at seg_name (its own hypotheses, then its children's).
 
     Each of the segment's few best hypotheses is tried with its whole
     subtree, so a hypothesis that only looks right (the heel taken for the
     ankle) loses when its children cannot fit. Siblings are solved one
     after the other on the state their elder siblings left.
+
+    Branch and bound: every score is >= 0, so a hypothesis is abandoned as
+    soon as its running total reaches the best total found so far (or
+    ``budget``, what the caller can still afford); this changes no result.
+    Returns (total, state, segments), or None when nothing beats ``budget``.
     """
     ms = template.marker_set
     seg = ms.segment(seg_name)
     tm, tc, mk, scale = state
     branch = mt.o.branch_trunk if depth < 2 else mt.o.branch
-    results = mt.match_segment(seg_name, mk, tm, scale, root=(depth == 0))
+    results = mt.match_segment(seg_name, mk, tm, scale, root=(depth == 0), need=branch)
     results = [r for r in results[:branch] if r.score <= results[0].score + mt.o.branch_gap]
     if depth == 0 and results and np.isfinite(results[0].shape_residual):
         # How well the root fits says whether the template is this subject (a static trial of
@@ -862,15 +935,35 @@ def _solve(mt, template, seg_name, state, depth):
         rel = results[0].shape_residual * mt.shape_weight / n_root
         mt.shape_weight = float(np.clip(2.5 * rel, mt.o.shape_weight_min, mt.o.shape_weight))
     best = None
+
+    def beats(total):
+        # Without a bound yet (first hypothesis at the top), anything is a labeling.
+        if best is not None:
+            return total < best[0]
+        return budget == np.inf or total < budget
+
     for res in results:
-        st = _commit(mt, template, seg, res, state, depth == 0)
         total = res.score
+        if not beats(total):
+            continue
+        st = _commit(mt, template, seg, res, state, depth == 0)
         segs = [res]
         for child in _children_by_size(ms, seg_name):
-            c_total, st, c_segs = _solve(mt, template, child.name, st, depth + 1)
+            if best is None and budget == np.inf:
+                bound = np.inf
+            else:
+                bound = (best[0] if best is not None else budget) - total
+            got = _solve(mt, template, child.name, st, depth + 1, bound)
+            if got is None:
+                total = None
+                break
+            c_total, st, c_segs = got
             total += c_total
             segs += c_segs
-        if best is None or total < best[0]:
+            if not beats(total):
+                total = None
+                break
+        if total is not None and beats(total):
             best = (total, st, segs)
     return best
 

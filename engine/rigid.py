@@ -54,7 +54,7 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     # Horn's closed form: the rotation is the unit quaternion of the largest
     # eigenvalue of a symmetric 4x4 matrix (always a proper rotation; about
     # twice as fast as a batched 3x3 SVD).
-    sm = np.einsum("...m,...mi,...mj->...ij", w, a0, b0) / safe_w[..., None, None]   # S_ij = sum a_i b_j
+    sm = np.matmul(np.swapaxes(w[..., None] * a0, -1, -2), b0) / safe_w[..., None, None]   # S_ij = sum a_i b_j
     sxx, sxy, sxz = sm[..., 0, 0], sm[..., 0, 1], sm[..., 0, 2]
     syx, syy, syz = sm[..., 1, 0], sm[..., 1, 1], sm[..., 1, 2]
     szx, szy, szz = sm[..., 2, 0], sm[..., 2, 1], sm[..., 2, 2]
@@ -89,8 +89,8 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
         s = lam / np.where(var_a > 0, var_a, 1.0)
     else:
         s = np.ones(wsum.shape)
-    t = cb - s[..., None] * np.einsum("...ij,...j->...i", r, ca)
-    pred = s[..., None, None] * np.einsum("...ij,...mj->...mi", r, a) + t[..., None, :]
+    t = cb - s[..., None] * np.matmul(r, ca[..., None])[..., 0]
+    pred = s[..., None, None] * np.matmul(a, np.swapaxes(r, -1, -2)) + t[..., None, :]
     res = ((pred - b) ** 2).sum(-1)
     rms = np.sqrt((w * res).sum(-1) / safe_w)
     nan = ~ok
@@ -117,7 +117,7 @@ def apply_transform(r: np.ndarray, t: np.ndarray, s, points: np.ndarray) -> np.n
     ndarray of shape (..., m, 3)
     """
     s = np.asarray(s, dtype=float)
-    return s[..., None, None] * np.einsum("...ij,...mj->...mi", r, points) + np.asarray(t)[..., None, :]
+    return s[..., None, None] * np.matmul(points, np.swapaxes(r, -1, -2)) + np.asarray(t)[..., None, :]
 
 
 def procrustes_mean(points: np.ndarray, *, n_iter: int = 3, min_points: int = 3) -> np.ndarray:
