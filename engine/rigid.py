@@ -70,9 +70,9 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     n4[..., 2, 3] = n4[..., 3, 2] = syz + szy
     n4[..., 3, 3] = -sxx - syy + szz
     n4 = np.where(np.isfinite(n4), n4, 0.0)
-    evals, evecs = np.linalg.eigh(n4)
-    q = evecs[..., :, 3]
-    lam = evals[..., 3]
+    ga = (w * (a0 * a0).sum(-1)).sum(-1) / safe_w
+    gb = (w * (b0 * b0).sum(-1)).sum(-1) / safe_w
+    q, lam = _top_eigenpair(n4, np.sqrt(np.where(np.isfinite(ga * gb), ga * gb, 0.0)))
     q0, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     r = np.empty(sm.shape)
     r[..., 0, 0] = q0 * q0 + qx * qx - qy * qy - qz * qz
@@ -85,8 +85,7 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     r[..., 2, 1] = 2 * (qz * qy + q0 * qx)
     r[..., 2, 2] = q0 * q0 - qx * qx - qy * qy + qz * qz
     if scale:
-        var_a = (w * (a0 * a0).sum(-1)).sum(-1) / safe_w
-        s = lam / np.where(var_a > 0, var_a, 1.0)
+        s = lam / np.where(ga > 0, ga, 1.0)
     else:
         s = np.ones(wsum.shape)
     t = cb - s[..., None] * np.matmul(r, ca[..., None])[..., 0]
@@ -100,6 +99,97 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
         s = np.where(nan, np.nan, s)
         rms = np.where(nan, np.nan, rms)
     return r, t, s, rms
+
+
+# Below this many matrices numpy's per-call overhead makes LAPACK's eigh the faster.
+_QCP_MIN_BATCH = 400
+
+
+def _adjugate4(m):
+    """Adjugate of (B, 4, 4) matrices (explicit 2x2-minor expansion) and their determinants."""
+    a = [[m[:, i, j] for j in range(4)] for i in range(4)]
+    s0 = a[0][0] * a[1][1] - a[1][0] * a[0][1]
+    s1 = a[0][0] * a[1][2] - a[1][0] * a[0][2]
+    s2 = a[0][0] * a[1][3] - a[1][0] * a[0][3]
+    s3 = a[0][1] * a[1][2] - a[1][1] * a[0][2]
+    s4 = a[0][1] * a[1][3] - a[1][1] * a[0][3]
+    s5 = a[0][2] * a[1][3] - a[1][2] * a[0][3]
+    c5 = a[2][2] * a[3][3] - a[3][2] * a[2][3]
+    c4 = a[2][1] * a[3][3] - a[3][1] * a[2][3]
+    c3 = a[2][1] * a[3][2] - a[3][1] * a[2][2]
+    c2 = a[2][0] * a[3][3] - a[3][0] * a[2][3]
+    c1 = a[2][0] * a[3][2] - a[3][0] * a[2][2]
+    c0 = a[2][0] * a[3][1] - a[3][0] * a[2][1]
+    out = np.empty(m.shape)
+    out[:, 0, 0] = a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3
+    out[:, 0, 1] = -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3
+    out[:, 0, 2] = a[3][1] * s5 - a[3][2] * s4 + a[3][3] * s3
+    out[:, 0, 3] = -a[2][1] * s5 + a[2][2] * s4 - a[2][3] * s3
+    out[:, 1, 0] = -a[1][0] * c5 + a[1][2] * c2 - a[1][3] * c1
+    out[:, 1, 1] = a[0][0] * c5 - a[0][2] * c2 + a[0][3] * c1
+    out[:, 1, 2] = -a[3][0] * s5 + a[3][2] * s2 - a[3][3] * s1
+    out[:, 1, 3] = a[2][0] * s5 - a[2][2] * s2 + a[2][3] * s1
+    out[:, 2, 0] = a[1][0] * c4 - a[1][1] * c2 + a[1][3] * c0
+    out[:, 2, 1] = -a[0][0] * c4 + a[0][1] * c2 - a[0][3] * c0
+    out[:, 2, 2] = a[3][0] * s4 - a[3][1] * s2 + a[3][3] * s0
+    out[:, 2, 3] = -a[2][0] * s4 + a[2][1] * s2 - a[2][3] * s0
+    out[:, 3, 0] = -a[1][0] * c3 + a[1][1] * c1 - a[1][2] * c0
+    out[:, 3, 1] = a[0][0] * c3 - a[0][1] * c1 + a[0][2] * c0
+    out[:, 3, 2] = -a[3][0] * s3 + a[3][1] * s1 - a[3][2] * s0
+    out[:, 3, 3] = a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0
+    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+    return out, det
+
+
+def _top_eigenpair(n4, upper):
+    """Largest eigenvalue and its unit eigenvector of traceless symmetric 4x4 matrices.
+
+    The quaternion characteristic polynomial method (Theobald 2005): Newton's
+    iteration on ``det(lambda I - N) = l^4 - tr(N^2)/2 l^2 - tr(N^3)/3 l + det N``
+    from an upper bound of the largest root (``upper``, here sqrt(Ga Gb))
+    converges to it monotonically; the eigenvector is the largest column of the
+    adjugate of ``N - lambda I``.  Where that column vanishes (a repeated
+    eigenvalue: collinear points) LAPACK's eigh decides.  About 1.4 times faster
+    than a batched eigh for these tiny matrices, from a few hundred of them
+    on (eigh below ``_QCP_MIN_BATCH``).
+    """
+    shape = n4.shape[:-2]
+    n = n4.reshape(-1, 4, 4)
+    if n.shape[0] < _QCP_MIN_BATCH:
+        evals, evecs = np.linalg.eigh(n)
+        return evecs[..., :, 3].reshape(shape + (4,)), evals[..., 3].reshape(shape)
+    lam = upper.reshape(-1).astype(float).copy()
+    scale = np.maximum(np.abs(n).max(axis=(1, 2)), 1e-300)
+    lam = np.maximum(lam, 0.0) * (1.0 + 1e-9) + 1e-12 * scale
+    n2 = np.matmul(n, n)
+    c2 = -0.5 * np.einsum("bii->b", n2)
+    c1 = -np.einsum("bij,bji->b", n2, n) / 3.0
+    _, c0 = _adjugate4(n)
+    for _ in range(60):
+        l2 = lam * lam
+        p = l2 * l2 + c2 * l2 + c1 * lam + c0
+        dp = 4.0 * l2 * lam + 2.0 * c2 * lam + c1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            step = np.where(dp > 0, p / dp, 0.0)
+        step = np.where(np.isfinite(step), step, 0.0)
+        lam = lam - step
+        if not (np.abs(step) > 1e-13 * scale).any():
+            break
+    m = n - lam[:, None, None] * np.eye(4)
+    adj, _ = _adjugate4(m)                     # symmetric: rows are its columns
+    norm = np.linalg.norm(adj, axis=2)
+    best = np.argmax(norm, axis=1)
+    top = norm[np.arange(n.shape[0]), best]
+    q = adj[np.arange(n.shape[0]), best] / np.maximum(top, 1e-300)[:, None]
+    # Rayleigh quotient: the eigenvalue to (nearly) machine precision even where Newton
+    # crept (two close roots).
+    lam = np.einsum("bi,bij,bj->b", q, n, q)
+    weak = ~(top > 1e-8 * scale ** 3)
+    if weak.any():
+        evals, evecs = np.linalg.eigh(n[weak])
+        q[weak] = evecs[..., :, 3]
+        lam[weak] = evals[..., 3]
+    return q.reshape(shape + (4,)), lam.reshape(shape)
 
 
 def apply_transform(r: np.ndarray, t: np.ndarray, s, points: np.ndarray) -> np.ndarray:

@@ -421,3 +421,38 @@ def test_procrustes_mean_edge_cases():
     assert procrustes_mean(np.zeros((0, 3, 3))).shape == (3, 3)
     with pytest.raises(ValueError, match="expected shape"):
         procrustes_mean(np.zeros((5, 3)))
+
+
+def test_batched_fits_agree_with_lapack_below_and_above_the_qcp_batch_size():
+    # fit_transform takes the quaternion-polynomial path for big batches and eigh for
+    # small ones: both must give the same similarity (noisy copies, mirrored sets,
+    # collinear points, whose rotation about the line is free, and exact copies).
+    from kdlabel.engine import rigid
+
+    rng = np.random.default_rng(4)
+    src = rng.normal(size=(5, 3)) * 80
+    n = rigid._QCP_MIN_BATCH + 50
+    q = rng.normal(size=(n, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w0, x, y, z = q.T
+    r = np.stack([w0 * w0 + x * x - y * y - z * z, 2 * (x * y - w0 * z), 2 * (x * z + w0 * y),
+                  2 * (x * y + w0 * z), w0 * w0 - x * x + y * y - z * z, 2 * (y * z - w0 * x),
+                  2 * (x * z - w0 * y), 2 * (y * z + w0 * x), w0 * w0 - x * x - y * y + z * z], -1).reshape(n, 3, 3)
+    dst = 1.2 * src @ np.swapaxes(r, -1, -2) + rng.normal(size=(n, 1, 3)) * 100 + rng.normal(size=(n, 5, 3))
+    dst[:20] = -dst[:20]                                             # mirrored: no rotation fits
+    line = np.outer(np.arange(5.0), [30.0, 0.0, 0.0])
+    srcs = np.broadcast_to(src, dst.shape).copy()
+    srcs[20:30] = line
+    dst[20:30] = line @ r[20:30].swapaxes(-1, -2) * 0.9
+    dst[30:40] = src
+    big = fit_transform(srcs, dst, scale=True)
+    small = [fit_transform(srcs[i:i + 10], dst[i:i + 10], scale=True) for i in range(0, n, 10)]
+    r_big, t_big, s_big, rms_big = big
+    r_sm, t_sm, s_sm, rms_sm = (np.concatenate(parts) for parts in zip(*small))
+    np.testing.assert_allclose(s_big, s_sm, rtol=1e-9)
+    np.testing.assert_allclose(rms_big, rms_sm, rtol=1e-7, atol=1e-5)     # mm
+    rest = np.r_[0:20, 30:n]                                         # rotation unique there
+    np.testing.assert_allclose(r_big[rest], r_sm[rest], atol=1e-8)
+    np.testing.assert_allclose(t_big[rest], t_sm[rest], atol=1e-6)
+    np.testing.assert_allclose(r_big[40:], r[40:], atol=0.05)        # and it is the truth
+    np.testing.assert_allclose(np.linalg.det(r_big), 1.0, atol=1e-9)
