@@ -18,3 +18,22 @@ def quiet_nan(func):
             warnings.simplefilter("ignore", RuntimeWarning)
             return func(*args, **kwargs)
     return wrapper
+
+
+def nanmedian(x, axis: int = -1):
+    """``np.nanmedian(x, axis=axis)`` by one sort (NaN sorts last), without the masked
+    arrays numpy uses for small inputs (several times faster on the engine's small
+    arrays); all-NaN slices give NaN, silently."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=float)
+    if x.ndim == 0:
+        return x
+    v = np.moveaxis(np.sort(x, axis=axis), axis, -1)
+    if v.shape[-1] == 0:
+        return np.full(v.shape[:-1], np.nan)
+    cnt = (~np.isnan(v)).sum(axis=-1)
+    lo = np.take_along_axis(v, np.maximum((cnt - 1) // 2, 0)[..., None], axis=-1)[..., 0]
+    hi = np.take_along_axis(v, np.minimum(cnt // 2, v.shape[-1] - 1)[..., None], axis=-1)[..., 0]
+    out = np.where(cnt % 2 == 1, lo, (lo + hi) / 2.0)
+    return np.where(cnt > 0, out, np.nan)

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ._util import quiet_nan
+from ._util import nanmedian, quiet_nan
 
 from .kdtree import LocalKDTree
 from .markersets import mirror_name
@@ -288,7 +288,7 @@ class _Matcher:
         x = self.x[:, tr[ok]]
         w = np.where(self.variable[idx[ok]], self.o.variable_weight, 1.0)
         r, t, s, _ = fit_transform(np.broadcast_to(sm.shape_mm[ok], x.shape), x, scale=True, weights=w)
-        s = np.full_like(s, scale if scale else np.nanmedian(s))
+        s = np.full_like(s, scale if scale else nanmedian(s))
         return r, t, s
 
     def parent_centre(self, seg_name, marker_track, scale):
@@ -405,7 +405,7 @@ class _Matcher:
             rsd = np.maximum(np.maximum(sm.reach_std_mm[free], self.o.place_floor_mm), self.o.reach_rel * rm)
             r_obs = np.linalg.norm(local, axis=-1)                       # (f, n_pool)
             with np.errstate(invalid="ignore"):
-                r_med = np.nanmedian(r_obs, axis=0)
+                r_med = nanmedian(r_obs, axis=0)
             zr = (r_med[None, :] - rm[:, None]) / rsd[:, None]
             c = c + self.o.reach_weight * np.where(np.isfinite(zr), _rho(zr ** 2), 0.0)
         return np.where(np.isnan(c), 30.0, c)
@@ -812,7 +812,7 @@ class _Matcher:
                 total = total + self._body_costs(fits)
                 if self.scale0:
                     # Soft prior: the root's scale should agree with the size of the whole cloud.
-                    s_h = np.nanmedian(fits[2], axis=1)
+                    s_h = nanmedian(fits[2], axis=1)
                     z = np.log(np.maximum(s_h, 1e-6) / self.scale0) / o.scale_prior_rel
                     total = total + o.scale_prior_weight * _rho(z ** 2)
             out += [(float(total[a]), float(shape_c[a]), items[a][4]) for a in range(len(items))]
@@ -833,7 +833,7 @@ def _root_scale(mt: _Matcher, template: Template, seg, tracks):
     x = mt.x[:, trs]
     w = np.where(mt.variable[sidx[idx]], mt.o.variable_weight, 1.0)
     _, _, s, _ = fit_transform(np.broadcast_to(sm.shape_mm[idx], x.shape), x, scale=True, weights=w)
-    return float(np.nanmedian(s))
+    return float(nanmedian(s))
 
 
 @quiet_nan

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._util import quiet_nan
+from ._util import nanmedian, quiet_nan
 
 from .rigid import apply_transform, fit_transform, procrustes_mean
 from .stats import DistanceStats
@@ -48,7 +48,7 @@ def _prediction_error(k, sets, ev):
     e = np.linalg.norm(pred - target[None], axis=-1)       # (S, f)
     cnt = np.isfinite(e).sum(1)
     with np.errstate(invalid="ignore"):
-        med = np.nanmedian(np.where(np.isfinite(e), e, np.nan), axis=1) if e.size else np.full(len(sets), np.nan)
+        med = nanmedian(np.where(np.isfinite(e), e, np.nan), axis=1) if e.size else np.full(len(sets), np.nan)
     return np.where(has & (cnt >= 3) & np.isfinite(med), med, np.inf)
 
 
@@ -167,7 +167,7 @@ class SubjectModel:
         pred = model.predict(q)
         err = np.linalg.norm(pred - q, axis=-1)
         with np.errstate(invalid="ignore"):
-            model.err_mm = np.nanmedian(err, axis=0) if err.size else np.full(n, np.nan)
+            model.err_mm = nanmedian(err, axis=0) if err.size else np.full(n, np.nan)
         return model
 
     def can_predict(self) -> np.ndarray:
