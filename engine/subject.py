@@ -18,62 +18,139 @@ import numpy as np
 
 from ._util import nanmedian, quiet_nan
 
-from .rigid import apply_transform, fit_transform, procrustes_mean
+from .rigid import apply_transform, fit_transform
 from .stats import DistanceStats
 
 __all__ = ["SubjectModel"]
 
 
-def _prediction_error(k, sets, ev):
-    """Median prediction error of marker k from each partner set (all the same size), on frames ev.
+def _prediction_errors(ks, sets, ev):
+    """Median prediction error of marker ks[i] from partner set sets[i], on frames ev.
 
-    Each set's reference is its first frame where marker and partners are all
-    visible; the error is that of predicting k in every other frame from a
-    rigid fit of the partners (all sets in one batched fit).
+    ks : (B,) int; sets : (B, j) int (all sets of one size); ev : (f, n, 3).
+    Each set's reference is its first frame where the marker and its partners
+    are all visible; the error is that of predicting the marker in every other
+    frame where it is visible from a rigid fit of the partners (one batched
+    fit for all rows).  inf where the marker is visible in fewer than 3
+    frames or fewer than 3 predictions exist.
     """
-    sets = np.asarray(sets, dtype=int)                    # (S, j)
-    target = ev[:, k]                                      # (f, 3)
-    ok = ~np.isnan(target[:, 0])
-    if ok.sum() < 3:
-        return np.full(len(sets), np.inf)
-    x = np.moveaxis(ev[ok][:, sets], 0, 1)                 # (S, f, j, 3)
-    target = target[ok]
-    full = ~np.isnan(x[..., 0]).any(-1)                   # (S, f)
+    ks = np.asarray(ks, dtype=int)
+    sets = np.asarray(sets, dtype=int)                    # (B, j)
+    b = ks.size
+    if b == 0:
+        return np.zeros(0)
+    target = np.moveaxis(ev[:, ks], 0, 1)                  # (B, f, 3)
+    x = np.moveaxis(ev[:, sets], 0, 1)                     # (B, f, j, 3)
+    tv = ~np.isnan(target[..., 0])                         # (B, f)
+    full = tv & ~np.isnan(x[..., 0]).any(-1)
     has = full.any(1)
     first = np.argmax(full, axis=1)
-    ref = x[np.arange(len(sets)), first]                   # (S, j, 3)
-    ref_t = target[first]                                  # (S, 3)
+    rows = np.arange(b)
+    ref = x[rows, first]                                   # (B, j, 3)
+    ref_t = target[rows, first]                            # (B, 3)
     r, t, s, _ = fit_transform(ref[:, None], x)
-    pred = s[..., None] * np.einsum("sfij,sj->sfi", r, ref_t) + t
-    e = np.linalg.norm(pred - target[None], axis=-1)       # (S, f)
+    pred = s[..., None] * np.einsum("bfij,bj->bfi", r, ref_t) + t
+    e = np.linalg.norm(pred - target, axis=-1)             # (B, f); NaN where not visible
+    e = np.where(tv & np.isfinite(e), e, np.nan)
     cnt = np.isfinite(e).sum(1)
-    with np.errstate(invalid="ignore"):
-        med = nanmedian(np.where(np.isfinite(e), e, np.nan), axis=1) if e.size else np.full(len(sets), np.nan)
-    return np.where(has & (cnt >= 3) & np.isfinite(med), med, np.inf)
+    med = nanmedian(e, axis=1) if e.shape[1] else np.full(b, np.nan)
+    return np.where((tv.sum(1) >= 3) & has & (cnt >= 3) & np.isfinite(med), med, np.inf)
 
 
-def _select_partners(k, candidates, ev, n_partners):
-    """Best-predicting triple among candidates, then greedy additions that lower the error."""
-    cand = [int(c) for c in candidates if c != k]
-    if len(cand) < 3:
-        return None
-    triples = list(itertools.combinations(cand[:6], 3))
-    errs = _prediction_error(k, triples, ev)
-    if not np.isfinite(errs).any():
-        return None
-    best = list(triples[int(np.argmin(errs))])
-    best_err = float(np.min(errs))
-    while len(best) < n_partners:
-        rest = [c for c in cand if c not in best]
-        if not rest:
+def _select_partners_all(cands, ev, n_partners):
+    """Partners of every marker: the best-predicting triple among its first six candidates,
+    then greedy additions (one candidate per round, while it lowers the error by 5 %).
+
+    cands : dict marker -> candidate partner list (markers with too little data left out).
+    Returns dict marker -> ndarray of partners, or None where no triple predicts it.
+    All markers' hypotheses of one round are scored in one batched fit.
+    """
+    out = {}
+    cand = {k: [int(c) for c in cs if c != k] for k, cs in cands.items()}
+    rows_k, rows_set = [], []
+    for k, cs in cand.items():
+        if len(cs) < 3:
+            out[k] = None
+            continue
+        for tri in itertools.combinations(cs[:6], 3):
+            rows_k.append(k)
+            rows_set.append(tri)
+    errs = _prediction_errors(rows_k, np.array(rows_set, dtype=int).reshape(-1, 3), ev)
+    best, best_err = {}, {}
+    start = 0
+    for k, cs in cand.items():
+        if len(cs) < 3:
+            continue
+        n = len(list(itertools.combinations(cs[:6], 3)))
+        e = errs[start:start + n]
+        tris = rows_set[start:start + n]
+        start += n
+        if not np.isfinite(e).any():
+            out[k] = None
+            continue
+        best[k] = list(tris[int(np.argmin(e))])
+        best_err[k] = float(np.min(e))
+    active = [k for k in best if len(best[k]) < n_partners]
+    while active:
+        rows_k, rows_set, spans = [], [], []
+        for k in active:
+            rest = [c for c in cand[k] if c not in best[k]]
+            spans.append((k, len(rows_k), rest))
+            for c in rest:
+                rows_k.append(k)
+                rows_set.append(best[k] + [c])
+        if not rows_k:
             break
-        e = _prediction_error(k, [best + [c] for c in rest], ev)
-        a = int(np.argmin(e))
-        if not e[a] < best_err * 0.95:
-            break
-        best.append(rest[a])
-        best_err = float(e[a])
-    return np.array(best, dtype=int)
+        errs = _prediction_errors(rows_k, np.array(rows_set, dtype=int), ev)
+        nxt = []
+        for k, at, rest in spans:
+            if not rest:
+                continue
+            e = errs[at:at + len(rest)]
+            a = int(np.argmin(e))
+            if not e[a] < best_err[k] * 0.95:
+                continue
+            best[k].append(rest[a])
+            best_err[k] = float(e[a])
+            if len(best[k]) < n_partners:
+                nxt.append(k)
+        active = nxt
+    for k in best:
+        out[k] = np.array(best[k], dtype=int)
+    return out
+
+
+@quiet_nan
+def _procrustes_means(q, sets, *, n_iter: int = 3):
+    """``procrustes_mean`` of ``q[:, set]`` over the frames where the set's first point
+    and at least three of the others are visible, for every set at once.
+
+    q : (f, n, 3); sets : list of int arrays (first: the marker, then >= 3 partners).
+    Returns a list of (len(set), 3) centred shapes (NaN rows: never seen).  The sets
+    are padded with missing points to one size and fitted in one batch per iteration
+    (each frame's fit is independent, so this is the per-set computation).
+    """
+    if not sets:
+        return []
+    size = max(len(st) for st in sets)
+    f = q.shape[0]
+    pts = np.full((len(sets), f, size, 3), np.nan)
+    for b, st in enumerate(sets):
+        sub = q[:, st]
+        both = ~np.isnan(sub[:, 0, 0]) & ((~np.isnan(sub[:, 1:, 0])).sum(1) >= 3)
+        pts[b, both, :len(st)] = sub[both]
+    nvis = (~np.isnan(pts[..., 0])).sum(-1)                          # (B, f)
+    usable = nvis >= 3
+    ref = pts[np.arange(len(sets)), np.argmax(nvis, axis=1)]        # (B, size, 3)
+    for _ in range(n_iter):
+        ref_c = ref - np.nanmean(ref, axis=1, keepdims=True)
+        r, t, s, _ = fit_transform(pts, ref_c[:, None], min_points=3)
+        good = ~np.isnan(s) & usable
+        aligned = apply_transform(np.where(good[..., None, None], r, np.nan), t, 1.0, pts)
+        new = np.nanmean(aligned, axis=1)
+        ref = np.where(np.isnan(new), ref_c, new)
+    ref = ref - np.nanmean(ref, axis=1, keepdims=True)
+    return [ref[b, :len(st)] for b, st in enumerate(sets)]
 
 
 @dataclass
@@ -139,10 +216,17 @@ class SubjectModel:
         partners, local = [], []
         seen = (~np.isnan(q[..., 0])).sum(0)
         ev = q[np.linspace(0, q.shape[0] - 1, min(q.shape[0], 40)).round().astype(int)] if q.shape[0] else q
+        goods = []
         for k in range(n):
             order = np.argsort(sd[k])
-            good = order[np.isfinite(sd[k, order])]
-            chosen = _select_partners(k, good[:n_candidates], ev, n_partners) if seen[k] >= min_frames else None
+            goods.append(order[np.isfinite(sd[k, order])])
+        picked = _select_partners_all({k: goods[k][:n_candidates] for k in range(n) if seen[k] >= min_frames},
+                                      ev, n_partners)
+        with_sets = [k for k in range(n) if picked.get(k) is not None]
+        shapes = dict(zip(with_sets, _procrustes_means(q, [np.concatenate([[k], picked[k]]) for k in with_sets])))
+        for k in range(n):
+            good = goods[k]
+            chosen = picked.get(k)
             if chosen is None:
                 if fallback is not None:
                     fb = fallback(k, good)
@@ -153,9 +237,7 @@ class SubjectModel:
                 partners.append(np.zeros(0, dtype=int))
                 local.append(np.zeros((0, 3)))
                 continue
-            sub = q[:, np.concatenate([[k], chosen])]
-            both = ~np.isnan(sub[:, 0, 0]) & ((~np.isnan(sub[:, 1:, 0])).sum(1) >= 3)
-            shape = procrustes_mean(sub[both])
+            shape = shapes[k]
             keep = ~np.isnan(shape[:, 0])
             if not keep[0] or keep[1:].sum() < 3:
                 partners.append(np.zeros(0, dtype=int))

@@ -448,3 +448,27 @@ def test_subject_model_from_dict_rejects_err_length(static_model):
     d["err_mm"] = d["err_mm"][:-1]
     with pytest.raises(ValueError):
         SubjectModel.from_dict(d)
+
+
+def test_batched_procrustes_means_equal_one_set_at_a_time():
+    # SubjectModel.fit aligns every marker's partner set in one padded batch; each set must
+    # come out as procrustes_mean of that set alone (frames: the marker and >= 3 partners seen).
+    from kdlabel.engine.rigid import procrustes_mean
+    from kdlabel.engine.subject import _procrustes_means
+
+    rng = np.random.default_rng(7)
+    shape = rng.normal(size=(9, 3)) * 60
+    f = 150
+    q = np.empty((f, 9, 3))
+    for i in range(f):
+        a = rng.normal(size=3)
+        rot, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        rot *= np.sign(np.linalg.det(rot))
+        q[i] = shape @ rot.T + a * 200 + rng.normal(size=(9, 3))
+    q[rng.random((f, 9)) < 0.25] = np.nan
+    sets = [np.array([0, 1, 2, 3]), np.array([4, 5, 6, 7, 8, 0]), np.array([8, 2, 5, 7, 1])]
+    got = _procrustes_means(q, sets)
+    for st, g in zip(sets, got):
+        sub = q[:, st]
+        both = ~np.isnan(sub[:, 0, 0]) & ((~np.isnan(sub[:, 1:, 0])).sum(1) >= 3)
+        np.testing.assert_allclose(g, procrustes_mean(sub[both]), atol=1e-8)
