@@ -274,15 +274,13 @@ class _Matcher:
         self.mirror_ref = {}          # segment name -> {template index: track} of its mirror image
         self.shape_weight = opts.shape_weight
         self.scale0 = None
-        self._unlabeled = None
+        self._unlabeled_mask = None   # (n_tracks,) bool: tracks unlabeled in the current match
 
     # ---- poses of labeled segments -----------------------------------------
     def segment_frames(self, seg_name, marker_track, scale):
         """Per-sample-frame similarity pose (r, t, s) of a labeled segment, or None."""
         sm = self.t.segments[seg_name]
-        idx = np.array(self.ms.segment_indices(seg_name))
-        tr = marker_track[idx]
-        ok = (tr >= 0) & sm.present
+        idx, tr, ok = self._pose_markers(seg_name, marker_track)
         if ok.sum() < 3:
             return None
         x = self.x[:, tr[ok]]
@@ -586,12 +584,16 @@ class _Matcher:
             return kept
         return self._match_segment(seg_name, sm, midx, marker_track, track_marker, scale, root)
 
+    def _pose_markers(self, seg_name, marker_track):
+        """A segment's marker indices, their tracks, and which are labeled and present
+        (segment_frames poses a segment with >= 3 of them)."""
+        idx = np.array(self.ms.segment_indices(seg_name))
+        tr = marker_track[idx]
+        return idx, tr, (tr >= 0) & self.t.segments[seg_name].present
+
     def _context_labeled(self, context, marker_track) -> bool:
-        """Whether segment_frames(context) has a pose: >= 3 of its present markers labeled."""
-        if not context:
-            return False
-        idx = np.array(self.ms.segment_indices(context))
-        return int(((marker_track[idx] >= 0) & self.t.segments[context].present).sum()) >= 3
+        """Whether segment_frames(context) has a pose."""
+        return bool(context) and int(self._pose_markers(context, marker_track)[2].sum()) >= 3
 
     def _match_segment(self, seg_name, sm, midx, marker_track, track_marker, scale, root, n_results=None):
         o = self.o
@@ -605,7 +607,6 @@ class _Matcher:
         if not free:
             return fail
         unl = np.flatnonzero(track_marker < 0)
-        self._unlabeled = set(unl.tolist())
         self._unlabeled_mask = track_marker < 0
         tol = o.root_rigid_tol_mm if root else o.rigid_tol_mm
         if anchors:
@@ -740,7 +741,7 @@ class _Matcher:
         if self.cluster is not None:
             cl = np.sort(self.cluster[allt], axis=1)
             total = total + o.cluster_penalty * (np.diff(cl, axis=1) != 0).sum(axis=1)
-            if not self.ms.children(sm.name) and self._unlabeled is not None:
+            if not self.ms.children(sm.name) and self._unlabeled_mask is not None:
                 # A leaf segment should explain its rigid cluster: tracks of the cluster left
                 # over are extra points (a head model's surface points beside the head markers).
                 # Per row: unlabeled tracks in the row's clusters, not in the row.
@@ -949,10 +950,8 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
         st = _commit(mt, template, seg, res, state, depth == 0)
         segs = [res]
         for child in _children_by_size(ms, seg_name):
-            if best is None and budget == np.inf:
-                bound = np.inf
-            else:
-                bound = (best[0] if best is not None else budget) - total
+            limit = best[0] if best is not None else budget
+            bound = np.inf if limit == np.inf else limit - total
             got = _solve(mt, template, child.name, st, depth + 1, bound)
             if got is None:
                 total = None

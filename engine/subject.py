@@ -67,24 +67,21 @@ def _select_partners_all(cands, ev, n_partners):
     """
     out = {}
     cand = {k: [int(c) for c in cs if c != k] for k, cs in cands.items()}
-    rows_k, rows_set = [], []
+    rows_k, rows_set, spans = [], [], []
     for k, cs in cand.items():
         if len(cs) < 3:
             out[k] = None
             continue
+        start = len(rows_set)
         for tri in itertools.combinations(cs[:6], 3):
             rows_k.append(k)
             rows_set.append(tri)
+        spans.append((k, start, len(rows_set)))
     errs = _prediction_errors(rows_k, np.array(rows_set, dtype=int).reshape(-1, 3), ev)
     best, best_err = {}, {}
-    start = 0
-    for k, cs in cand.items():
-        if len(cs) < 3:
-            continue
-        n = len(list(itertools.combinations(cs[:6], 3)))
-        e = errs[start:start + n]
-        tris = rows_set[start:start + n]
-        start += n
+    for k, start, stop in spans:
+        e = errs[start:stop]
+        tris = rows_set[start:stop]
         if not np.isfinite(e).any():
             out[k] = None
             continue
