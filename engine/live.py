@@ -53,6 +53,7 @@ concession to the daemon is the optional worker thread for calibration.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import threading
@@ -1836,12 +1837,7 @@ class LiveLabeler:
         job = self._refine_job
         if job is not None and self._job_done(job):
             self._refine_job = None
-            if job.error is not None:
-                if not isinstance(job.error, (ValueError, np.linalg.LinAlgError)):
-                    raise job.error
-                logger.info("live labeler: refit failed (%s); keeping the current predictor", job.error)
-            else:
-                self._take_refit(*job.result)
+            self._settle(job.result, job.error, self._refit_done, self._refit_failed)
         if self._labeled_frames % self._sample_stride == 0 and n_seen >= 0.5 * self._pred.n_can:
             self._res_seen += 1
             if self._res_fill < self._res_frames.shape[0]:
@@ -1861,16 +1857,41 @@ class LiveLabeler:
         self._refits_left -= 1
         args = (self._res_frames[: self._res_fill].astype(float), self._cal.model, _segments(self.template),
                 self.drift_threshold_mm, o, self.template)
-        if o.background:
-            self._refine_job = _Job(_run_refit, args, self._executor)
-            self._job_done(self._refine_job, poll=False)
-            return
-        try:
-            result = _run_refit(*args)
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            logger.info("live labeler: refit failed (%s); keeping the current predictor", exc)
-            return
+        self._refine_job = self._start(_run_refit, args, self._refit_done, self._refit_failed)
+
+    def _refit_done(self, result) -> None:
         self._take_refit(*result)
+
+    @staticmethod
+    def _refit_failed(exc: BaseException) -> None:
+        logger.info("live labeler: refit failed (%s); keeping the current predictor", exc)
+
+    def _start(self, fn, args, done, failed) -> _Job | None:
+        """Run ``fn(*args)``: as a background job (returned, to be collected with
+        :meth:`_settle` once :meth:`_job_done`) with ``background``, else now, handing its
+        result to ``done`` or its labeling failure to ``failed`` (None returned)."""
+        if self.options.background:
+            job = _Job(fn, args, self._executor)
+            self._job_done(job, poll=False)
+            return job
+        try:
+            result = fn(*args)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            failed(exc)
+            return None
+        done(result)
+        return None
+
+    @staticmethod
+    def _settle(result, error: BaseException | None, done, failed) -> None:
+        """A finished job's outcome: ``done(result)``, ``failed(error)`` for a labeling
+        failure (ValueError, LinAlgError); anything else is a bug and is raised."""
+        if error is None:
+            done(result)
+        elif isinstance(error, (ValueError, np.linalg.LinAlgError)):
+            failed(error)
+        else:
+            raise error
 
     def _relabel_step(self, p: np.ndarray, tids: np.ndarray, rows: np.ndarray, n_seen: int,
                       frame: int) -> None:
@@ -1884,12 +1905,8 @@ class LiveLabeler:
         if job is not None:
             if self._job_done(job):
                 self._relabel_job = None
-                if job.error is None:
-                    self._adopt_relabel(job.result, frame)
-                elif isinstance(job.error, (ValueError, np.linalg.LinAlgError)):
-                    logger.debug("live labeler: relabeling the recent tracks failed: %s", job.error)
-                else:
-                    raise job.error
+                self._settle(job.result, job.error, functools.partial(self._adopt_relabel, frame=frame),
+                             self._relabel_failed)
             return
         stuck = rows.size - n_seen >= 3 and self._pred.n_can - n_seen >= 3
         if not stuck:
@@ -1906,16 +1923,12 @@ class LiveLabeler:
         args = (points, col_ids, template, self.rate_hz_ / self._decimation)
         logger.info("live labeler: markers missing for %.1f s; labeling the last %d frames again",
                     (frame - self._stuck_since) / self.rate_hz_, points.shape[0])
-        if o.background:
-            self._relabel_job = _Job(_run_relabel, args, self._executor)
-            self._job_done(self._relabel_job, poll=False)
-            return
-        try:
-            result = _run_relabel(*args)
-        except (ValueError, np.linalg.LinAlgError) as exc:
-            logger.debug("live labeler: relabeling the recent tracks failed: %s", exc)
-            return
-        self._adopt_relabel(result, frame)
+        self._relabel_job = self._start(_run_relabel, args, functools.partial(self._adopt_relabel, frame=frame),
+                                        self._relabel_failed)
+
+    @staticmethod
+    def _relabel_failed(exc: BaseException) -> None:
+        logger.debug("live labeler: relabeling the recent tracks failed: %s", exc)
 
     def _adopt_relabel(self, tracks: dict[int, int], frame: int) -> None:
         """Give missing markers the tracks an offline relabeling found for them, when it
