@@ -321,22 +321,29 @@ def _kabsch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray):
     src, dst : (B, K, 3); weight : (B, K), 0 where a point is not to be used
     (dst may hold NaN there).  Returns R (B, 3, 3), cs (B, 3), cd (B, 3) and
     the number of points used (B,).
+
+    Few numpy calls (this runs per frame, on small batches, where each call's
+    overhead is most of the cost): the weighted centred cross-covariance, its
+    SVD ``U S Vt``, and ``R = V diag(1, 1, d) Uᵀ`` with ``d = det(U Vt)``.
     """
     w = weight[..., None]
-    n = (weight > 0).sum(axis=1)
+    used = weight > 0
+    n = used.sum(axis=1)
     ws = np.maximum(weight.sum(axis=1), 1e-12)[:, None]
-    dst0 = np.where(w > 0, dst, 0.0)
+    dst0 = np.where(used[..., None], dst, 0.0)
     cs = (src * w).sum(axis=1) / ws
     cd = (dst0 * w).sum(axis=1) / ws
+    # Rows with weight 0 add nothing: a is 0 there, b is finite.
     a = (src - cs[:, None]) * w
-    b = (dst0 - cd[:, None]) * (w > 0)
-    h = np.einsum("bki,bkj->bij", a, b)
+    b = dst0 - cd[:, None]
+    h = np.swapaxes(a, 1, 2) @ b
     u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(u) * np.linalg.det(vt))
-    d = np.where(d == 0, 1.0, d)
-    v = np.swapaxes(vt, 1, 2).copy()
-    v[:, :, 2] *= d[:, None]
-    r = v @ np.swapaxes(u, 1, 2)
+    uvt = u @ vt
+    r = np.swapaxes(uvt, 1, 2)                     # V Uᵀ
+    flip = np.linalg.det(uvt) < 0
+    if flip.any():
+        # A reflection: negate the direction of the smallest singular value.
+        r = r - 2.0 * vt[:, 2, :, None] * u[:, None, :, 2] * flip[:, None, None]
     return r, cs, cd, n
 
 
@@ -652,9 +659,16 @@ class _Predictor:
         """Predict markers (one frame) from their visible partners; (len(markers), 3), NaN if < 3."""
         markers = np.asarray(markers, dtype=np.intp)
         x = pos_ext[self.partners[markers]]                       # (M, K, 3)
-        w = self._weights(self.real[markers] & ~np.isnan(x[..., 0]), self.std_mm[markers], self.weight[markers])
+        visible = self.real[markers] & ~np.isnan(x[..., 0])
+        std = self.std_mm[markers]
+        # The steadiest partners (as _weights, for one frame: fewer calls): the third
+        # visible one's std (any slot where fewer than three are visible: they get NaN).
+        third = np.minimum((np.cumsum(visible, axis=1) < 3).sum(axis=1), visible.shape[1] - 1)
+        s3 = std[np.arange(markers.size), third]
+        use = visible & (std <= np.maximum(1.5 * s3, self.rigid_mm)[:, None])
+        w = np.where(use, self.weight[markers], 0.0)
         r, cs, cd, n = _kabsch(self.src[markers], x, w)
-        pred = cd + np.einsum("mij,mj->mi", r, self.own[markers] - cs)
+        pred = cd + (r @ (self.own[markers] - cs)[:, :, None])[:, :, 0]
         pred[n < 3] = np.nan
         return pred
 
@@ -689,10 +703,9 @@ class _Predictor:
         diff = x - pos_ext[..., :m, None, :]
         d = np.sqrt(np.einsum("...i,...i->...", diff, diff))
         dev = np.maximum(np.abs(d - self.c_mean), self.c_tol) - self.c_tol
-        dev[np.isnan(dev)] = np.inf
-        second = np.partition(dev, 1, axis=-1)[..., 1]
-        second[np.isinf(second)] = np.nan
-        return second
+        # NaN (a partner or the marker not seen, or no partner in the slot) orders last
+        # in a partition, as in a sort: the second smallest is NaN when < 2 are seen.
+        return np.partition(dev, 1, axis=-1)[..., 1]
 
 
 def _assign(cost: np.ndarray, gate: np.ndarray, *, margin: np.ndarray | None = None):
@@ -2315,39 +2328,40 @@ class LiveLabeler:
         self._rebuild_lookup()
 
     def _match(self, p, rows, vids, mk_rows, unl, index, pos_ext, missing, frame):
-        """Give unlabeled points to missing markers; updates the arrays in place."""
+        """Give unlabeled points to missing markers; updates the arrays in place.
+
+        Runs on the few frames where a point appears or a label was dropped, so it is
+        always run cold: written with few numpy calls (boolean masks, no set routines).
+        """
         o = self.options
         pred = self._pred
-        m = self._m
         seen_ext = np.append(index >= 0, False)
-        cnt = pred.n_visible_partners(seen_ext, missing)
-        rig = missing[(cnt >= 3) & pred.can[missing]]
-        mk_list, pr_list, gate_list = [], [], []
+        cnt = (pred.real[missing] & seen_ext[pred.partners[missing]]).sum(axis=1)
+        rig_ok = (cnt >= 3) & pred.can[missing]
+        rig = missing[rig_ok]
         if rig.size:
             pr = pred.predict(pos_ext, rig)
             ok = ~np.isnan(pr[:, 0])
-            mk_list.append(rig[ok])
-            pr_list.append(pr[ok])
-            gate_list.append(self._gate[rig[ok]])
-        done = np.concatenate(mk_list) if mk_list else np.zeros(0, dtype=np.intp)
-        rest = np.setdiff1d(missing, done)
+            mk, pr = rig[ok], pr[ok]
+            gate = self._gate[mk]
+            rig_ok[rig_ok] = ok
+            rest = missing[~rig_ok]
+        else:
+            mk, pr, gate = rig, np.zeros((0, 3)), np.zeros(0)
+            rest = missing
         if rest.size and self._prev is not None:
-            cont = rest[~np.isnan(self._prev[rest, 0])]
-            if cont.size:
-                last = self._prev[cont]
+            last = self._prev[rest]
+            has = ~np.isnan(last[:, 0])
+            if has.any():
+                cont, last = rest[has], last[has]
                 if self._prev2 is not None:
                     before = self._prev2[cont]
                     last = np.where(np.isnan(before), last, 2.0 * last - before)
-                mk_list.append(cont)
-                pr_list.append(last)
-                gate_list.append(np.full(cont.size, o.continuity_gate_mm))
-        if not mk_list:
-            return np.zeros(0, dtype=np.intp), np.zeros(0)
-        mk = np.concatenate(mk_list)
+                mk = np.concatenate([mk, cont])
+                pr = np.concatenate([pr, last])
+                gate = np.concatenate([gate, np.full(cont.size, o.continuity_gate_mm)])
         if mk.size == 0:
-            return mk, np.zeros(0)
-        pr = np.concatenate(pr_list)
-        gate = np.concatenate(gate_list)
+            return self._no_int, self._no_float
         cost = cdist(pr, p[rows[unl]])
         if self._blacklist:
             col_of = {int(t): j for j, t in enumerate(vids[unl])}
@@ -2364,7 +2378,7 @@ class LiveLabeler:
         if r.size < mk.size:
             r, c = self._wide_matches(cost, gate, np.minimum(o.wide_factor * gate, o.wide_cap_mm), r, c)
         if r.size == 0:
-            return np.zeros(0, dtype=np.intp), np.zeros(0)
+            return self._no_int, self._no_float
         ks = mk[r]
         urows = unl[c]
         self._marker_track[ks] = vids[urows]
@@ -2381,22 +2395,29 @@ class LiveLabeler:
         """Add matches beyond the gate, within the wide gate, for rows (markers) left
         unmatched whose best column (point) is the only one anywhere near (and for which no
         other row is anywhere near either)."""
-        free_r = np.setdiff1d(np.arange(cost.shape[0]), r)
-        free_c = np.setdiff1d(np.arange(cost.shape[1]), c)
-        if free_r.size == 0 or free_c.size == 0:
+        free_r = np.ones(cost.shape[0], dtype=bool)
+        free_r[r] = False
+        free_c = np.ones(cost.shape[1], dtype=bool)
+        free_c[c] = False
+        if not free_r.any() or not free_c.any():
             return r, c
-        sub = cost[np.ix_(free_r, free_c)]
-        best = sub.argmin(axis=1)
-        bc = sub[np.arange(free_r.size), best]
-        need = np.maximum(2.0 * bc, bc + gate[free_r])
-        cand = np.flatnonzero(np.isfinite(bc) & (bc <= wide[free_r]))
+        # Each free row's nearest free column.
+        sub = np.where(free_c, cost, np.inf)
+        fr = np.flatnonzero(free_r)
+        best = sub[fr].argmin(axis=1)
+        bc = sub[fr, best]
+        need = np.maximum(2.0 * bc, bc + gate[fr])
+        cand = np.flatnonzero(np.isfinite(bc) & (bc <= wide[fr]))
         add_r, add_c = [], []
         for i in cand:
-            col = free_c[best[i]]
-            row = free_r[i]
-            others_c = np.delete(cost[row], col)
-            others_r = np.delete(cost[:, col], row)
-            if (others_c.size and others_c.min() < need[i]) or (others_r.size and others_r.min() < need[i]):
+            col = int(best[i])
+            row = int(fr[i])
+            # The nearest other column of the row, and other row of the column.
+            cr = cost[row].copy()
+            cr[col] = np.inf
+            cc = cost[:, col].copy()
+            cc[row] = np.inf
+            if cr.min(initial=np.inf) < need[i] or cc.min(initial=np.inf) < need[i]:
                 continue
             if col in add_c:
                 continue

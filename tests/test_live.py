@@ -566,3 +566,51 @@ def test_real_cmu_02_05_replay(template):
     correct, false = run.rates()
     assert correct >= 0.995, correct
     assert false <= 0.001, false
+
+
+def _kabsch_reference(src, dst, weight):
+    """The textbook weighted Kabsch fit (LAPACK SVD, reflection fixed), one batch at a time."""
+    out = []
+    for s, d, w in zip(src, dst, weight):
+        use = w > 0
+        s, d, w = s[use], d[use], w[use]
+        cs = (w[:, None] * s).sum(0) / w.sum()
+        cd = (w[:, None] * d).sum(0) / w.sum()
+        h = ((s - cs) * w[:, None]).T @ (d - cd)
+        u, _, vt = np.linalg.svd(h)
+        fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(vt.T @ u.T))])
+        out.append((vt.T @ fix @ u.T, cs, cd))
+    return out
+
+
+@pytest.mark.parametrize("case", ["general", "three_points", "coplanar", "mirrored"])
+def test_kabsch_matches_the_textbook_fit_and_is_a_proper_rotation(case):
+    from kdlabel.engine.live import _kabsch
+
+    rng = np.random.default_rng(7)
+    b, k = 12, 6
+    src = rng.normal(0.0, 100.0, (b, k, 3))
+    if case == "coplanar":
+        src[..., 2] = 0.0
+    q, _ = np.linalg.qr(rng.normal(size=(b, 3, 3)))
+    q *= np.sign(np.linalg.det(q))[:, None, None]                 # proper rotations
+    if case == "mirrored":
+        q[:, :, 0] *= -1.0                                        # a reflection: no rotation fits exactly
+    dst = src @ np.swapaxes(q, 1, 2) + rng.normal(0.0, 500.0, (b, 1, 3)) + rng.normal(0.0, 1.0, (b, k, 3))
+    weight = rng.uniform(0.5, 2.0, (b, k))
+    if case == "three_points":
+        weight[:, 3:] = 0.0
+        dst[:, 3:] = np.nan                                       # unused points may be missing
+    r, cs, cd, n = _kabsch(src, dst, weight)
+    np.testing.assert_array_equal(n, 3 if case == "three_points" else k)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-12)
+    np.testing.assert_allclose(r @ np.swapaxes(r, 1, 2), np.broadcast_to(np.eye(3), r.shape), atol=1e-12)
+    for i, (r_ref, cs_ref, cd_ref) in enumerate(_kabsch_reference(src, dst, weight)):
+        np.testing.assert_allclose(r[i], r_ref, atol=1e-9)
+        np.testing.assert_allclose(cs[i], cs_ref, atol=1e-9)
+        np.testing.assert_allclose(cd[i], cd_ref, atol=1e-9)
+    if case == "general":
+        # Exact data: the fit recovers the rotation.
+        exact = src @ np.swapaxes(q, 1, 2)
+        r2, *_ = _kabsch(src, exact, weight)
+        np.testing.assert_allclose(r2, q, atol=1e-9)
