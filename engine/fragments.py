@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from ._util import quiet_nan
 from .rigid import fit_transform, apply_transform
 from .stats import DistanceStats
 
@@ -285,6 +286,7 @@ def tracks_points(points_mm: np.ndarray, frags: Fragments, track: np.ndarray) ->
     return out, tmap
 
 
+@quiet_nan
 def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_count: int = 20,
                     max_samples: int = 150, body_radius_mm: float = 1500.0) -> np.ndarray:
     """Flag tracks that are not measured markers.
@@ -363,18 +365,20 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # frame are the ends of a computed frame's axes (a segment's anterior, lateral and proximal
     # axis points around its origin). Two alone may be markers with the common point computed
     # between them (a wrist centre between two styloid markers): those are left alone.
-    qa = q[np.unique(np.linspace(0, q.shape[0] - 1, min(q.shape[0], 80)).round().astype(int))]
-    need = min(min_count, max(2, qa.shape[0] // 2))
+    # Sampled densely enough that a fragment of a tenth of the frames still counts (trials may
+    # come cut into fragments of half a second): equal-distance rules are exact, few samples do.
+    need = min(min_count, max(2, q.shape[0] // 20))
     mean_d = np.where(np.isnan(mean), np.inf, mean)
+    not_self = ~np.eye(n, dtype=bool)
     for o in range(n):
         if not (mean_d[o] < 800.0).sum() >= 3:
             continue
-        d = np.linalg.norm(qa - qa[:, o:o + 1], axis=-1)                    # (f, n)
-        cand = np.flatnonzero(((~np.isnan(d)).sum(0) >= need) & (np.arange(n) != o)
-                              & (mean_d[o] < 800.0))
+        # Candidates: seen with o in at least `need` frames (st counts exactly those).
+        cand = np.flatnonzero((st.count_[o] >= need) & not_self[o] & (mean_d[o] < 800.0))
         if cand.size < 3:
             continue
-        dd = d[:, cand]
+        ro = np.flatnonzero(seen[:, o])
+        dd = np.linalg.norm(q[ro][:, cand] - q[ro, o][:, None], axis=-1)    # (frames with o, cand)
         with np.errstate(invalid="ignore"):
             mu = np.nanmean(dd, axis=0)
         # Only candidates with a near-equal mean distance can match: sort and compare neighbours.
@@ -399,13 +403,24 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
             np.fill_diagonal(same, True)
             members = np.flatnonzero(same.sum(1) >= 3)
             if members.size >= 3:
-                flagged[cand[np.array(g)[members]]] = True
+                ends = cand[np.array(g)[members]]
+                flagged[ends] = True
+                # Ends of orthonormal axes (pairwise sqrt(2) times as far apart as from the
+                # common point, exactly): the common point is the computed frame's origin.
+                radius = float(np.nanmedian(mu[np.array(g)[members]]))
+                pair = mean[np.ix_(ends, ends)]
+                square = exact[np.ix_(ends, ends)] & (np.abs(pair - np.sqrt(2.0) * radius) < 0.5)
+                if square.sum() >= 2:
+                    flagged[o] = True
     # Lone exact pairs: a marker and a point computed at a fixed offset from it. Such points
     # (joint centres, segment origins) lie inside the body, the marker on the skin: the member
     # nearer the body's centre (median of the remaining tracks) is the computed one.
+    # Both members are compared over the frames where both are seen: tracks may be fragments
+    # of different spans, and a knee marker over a stance phase can be nearer the body's
+    # centre than its joint centre over a swing.
     with np.errstate(invalid="ignore"):
         body = np.nanmedian(np.where(flagged[None, :, None], np.nan, q), axis=1, keepdims=True)
-        inner = np.nanmedian(np.linalg.norm(q - body, axis=-1), axis=0)
+        inner = np.linalg.norm(q - body, axis=-1)                               # (f, n)
     near = np.where(np.isnan(mean), np.inf, mean)
     for j in range(n):
         if flagged[j]:
@@ -413,15 +428,21 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         for k in np.flatnonzero(strict[j] & apart[j] & ~flagged):
             if k <= j or flagged[j] or flagged[k]:
                 continue
-            dj, dk = inner[j], inner[k]
+            both = seen[:, j] & seen[:, k]
+            if not both.any():
+                continue
+            dj, dk = np.median(inner[both, j]), np.median(inner[both, k])
             if near[j, k] < 30.0:
-                # A few mm apart: the body's centre cannot tell; the segment's can.
-                others = [t for t in np.argsort(near[j]) if t not in (j, k) and not flagged[t]][:6]
+                # A few mm apart: the body's centre cannot tell; the segment's can. Its centre
+                # from the nearest tracks that are neither flagged nor exact with either member
+                # (the computed point's own axis ends, unflagged, would pull it their way).
+                others = [t for t in np.argsort(near[j]) if t not in (j, k) and not flagged[t]
+                          and not exact[j, t] and not exact[k, t]][:6]
                 if len(others) >= 3:
                     with np.errstate(invalid="ignore"):
-                        c_loc = np.nanmean(q[:, others], axis=1)
-                        dj = np.nanmedian(np.linalg.norm(q[:, j] - c_loc, axis=-1))
-                        dk = np.nanmedian(np.linalg.norm(q[:, k] - c_loc, axis=-1))
+                        c_loc = np.nanmean(q[both][:, others], axis=1)
+                        dj = np.nanmedian(np.linalg.norm(q[both, j] - c_loc, axis=-1))
+                        dk = np.nanmedian(np.linalg.norm(q[both, k] - c_loc, axis=-1))
             if np.isfinite(dj) and np.isfinite(dk):
                 flagged[j if dj < dk else k] = True
     return flagged

@@ -11,6 +11,7 @@ the number of such frames.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial.distance import cdist
 
 __all__ = ["DistanceStats", "distance_std", "pairwise_distances"]
 
@@ -75,9 +76,29 @@ class DistanceStats:
         if p.ndim != 3 or p.shape[1:] != (self.n_tracks, 3):
             raise ValueError(f"points_mm: expected shape (n_frames, {self.n_tracks}, 3) or "
                              f"({self.n_tracks}, 3), got {np.shape(points_mm)}")
+        n = self.n_tracks
+        seen = ~np.isnan(p).any(axis=2)                                   # (f, n)
+        n_seen = seen.sum(axis=1)
+        if p.shape[0] and (n > 64 or float(np.mean(n_seen)) < 0.3 * n):
+            # Many tracks, or sparse frames (a trial cut into fragments: hundreds of columns,
+            # a few dozen present at a time): frame by frame, only the pairs present in the
+            # frame are computed and added (the dense (frames, n, n, 3) arrays below would
+            # cost tens of times more).
+            for f in np.flatnonzero(n_seen):
+                v = np.flatnonzero(seen[f])
+                d = cdist(p[f, v], p[f, v])
+                ix = np.ix_(v, v)
+                shift = self._shift[ix]
+                shift = np.where(np.isnan(shift), d, shift)
+                self._shift[ix] = shift
+                d -= shift
+                self._s1[ix] += d
+                self._s2[ix] += d * d
+                self.count_[ix] += 1
+            return self
         # Chunks of frames small enough that the (chunk, n, n, 3) difference array stays
         # around 40 MB, whatever the number of tracks.
-        chunk = int(max(1, min(256, 5_000_000 // max(self.n_tracks * self.n_tracks, 1))))
+        chunk = int(max(1, min(256, 5_000_000 // max(n * n, 1))))
         for start in range(0, p.shape[0], chunk):
             d = pairwise_distances(p[start:start + chunk])
             ok = ~np.isnan(d)

@@ -47,14 +47,13 @@ def _xfail(reason):
     return pytest.mark.xfail(strict=True, reason=reason)
 
 
-_BELT_STATIC = _xfail("measured 98.2 % correct, 0.35 % false: CLAV is confused with the Nexus thorax "
-                      "origin 7 mm behind it, RTOE with a toe-axis model point, in some fragments")
-_BELT_BUILTIN = _xfail("measured 89.6 % correct, 9.0 % false: wrist bar sides (WRB) and LBHD taken by "
-                       "neighbouring model points with the generic template")
-_PYCGM_STATIC = _xfail("measured 79.5 % correct, 20.2 % false: the trial's 42 extra leg markers (medial "
+_BELT_BUILTIN = _xfail("measured 97.0 % correct, 5.8 % false: LWRB taken by the wrist centre and hand "
+                       "points (not exactly rigid in this export) and the template's RFRM, which this "
+                       "trial lacks, by the hand origin, with the generic template")
+_PYCGM_STATIC = _xfail("measured 82.1 % correct, 17.5 % false: the trial's 42 extra leg markers (medial "
                        "knee/ankle, second foot set) replace lateral ones in 2-3 marker leg segments")
-_PYCGM_BUILTIN = _xfail("measured 20.5 % correct, 66 % false: the root and trunk are matched to the wrong "
-                        "points among 42 extra markers and ~20 model points")
+_PYCGM_BUILTIN = _xfail("measured 35.9 % correct, 53.8 % false: the root and trunk are matched to the wrong "
+                        "points among 42 extra markers")
 
 
 CASES = [
@@ -66,7 +65,7 @@ CASES = [
     ("cmu41", "builtin", "cmu_07_01.c3d"),
     ("cmu41", "builtin", "cmu_07_12.c3d"),
     ("cmu41", "builtin", "cmu_16_07.c3d"),
-    pytest.param("pig", "pig_BELT_C_static.c3d", "pig_BELT_C_motion.c3d", marks=_BELT_STATIC),
+    ("pig", "pig_BELT_C_static.c3d", "pig_BELT_C_motion.c3d"),
     pytest.param("pig", "builtin", "pig_BELT_C_motion.c3d", marks=_BELT_BUILTIN),
     pytest.param("pig", "pycgm_test_static.c3d", "pycgm_test_movement.c3d", marks=_PYCGM_STATIC),
     pytest.param("pig", "builtin", "pycgm_test_movement.c3d", marks=_PYCGM_BUILTIN),

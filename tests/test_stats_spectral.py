@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -380,3 +382,23 @@ def test_hierarchical_clusters_are_rigid_and_nested_in_parts(rom_clusters):
     for b in ("head", "pelvis", "foot_l", "foot_r"):
         idx = [i for i, x in enumerate(bones) if x == b]
         assert len(set(rc.labels[idx])) == 1, b
+
+
+@pytest.mark.parametrize("n, visible", [(90, 0.9), (200, 0.1), (30, 0.1)])
+def test_many_or_sparse_tracks_give_the_plain_statistics(n, visible):
+    """The frame-by-frame path (many tracks, or few present at a time, as in a trial cut
+    into fragments) gives the NaN-masked mean and std of every pair."""
+    rng = np.random.default_rng(n)
+    p = rng.normal(0.0, 300.0, (60, n, 3))
+    p[rng.random((60, n)) > visible] = np.nan
+    got = DistanceStats(n).update(p)
+    d = pairwise_distances(p)
+    count = (~np.isnan(d)).sum(axis=0)
+    np.testing.assert_array_equal(got.count_, count)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        np.testing.assert_allclose(got.mean(), np.nanmean(d, axis=0), rtol=1e-12)
+        want = np.where(count >= 2, np.nanstd(d, axis=0), np.nan)
+    np.fill_diagonal(want, 0.0)
+    np.testing.assert_allclose(got.std(), want, rtol=1e-9, atol=1e-9)
+    assert (count >= 2).sum() > 2 * n  # not a degenerate comparison

@@ -1,0 +1,53 @@
+"""Model points mixed into a real Plug-in Gait export, found without names (real data).
+
+``pig_BELT_C_motion`` carries, beside its 35 markers, the points Nexus
+computed from them: segment origins with their axis ends (``LFEO``,
+``LFEA`` ...), joint centres at a fixed distance from one marker (the knee
+centre 60.5 mm from ``LKNE``), a thorax origin 8 mm behind ``CLAV``.  Cut
+into fragments of 0.5-3 s (as the accuracy tests cut them) the columns of
+a marker and of its computed partner cover different spans; the detection
+must still flag the computed member of every exact pair, never the marker.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from _shared import shared_path
+from accuracy import truth_markers
+from kdlabel.engine.fragments import computed_tracks, remove_duplicates
+from kdlabel.engine.markersets import builtin_marker_set
+from kdlabel.engine.perturb import Perturbed, fragment, shuffle_columns
+from kdlabel.replay.c3dio import read_c3d
+
+
+@pytest.fixture(scope="module")
+def belt():
+    trial = read_c3d(shared_path("pig_BELT_C_motion.c3d"))
+    usable = ~trial.is_model_output
+    names = np.array([n for n, u in zip(trial.names, usable) if u])
+    marker = truth_markers(list(names), builtin_marker_set("pig")) >= 0
+    return trial, trial.points_mm[:, usable], names, marker
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_no_marker_is_taken_for_a_model_point_in_fragments(belt, seed):
+    trial, pts, names, marker = belt
+    rng = np.random.default_rng(seed)
+    p = Perturbed(points_mm=np.asarray(pts, float), truth=np.arange(pts.shape[1]))
+    p = fragment(p, rate_hz=trial.rate_hz, rng=rng, min_fragment_s=0.5, max_fragment_s=3.0, max_gap_s=0.2)
+    p = shuffle_columns(p, rng=rng)
+    x, _ = remove_duplicates(p.points_mm)
+    flagged = computed_tracks(x, std_mm=0.05, max_samples=300, min_count=25)   # as label_trial calls it
+    src = p.truth
+    seen = ~np.isnan(x[..., 0])
+    wrong = sorted({str(names[src[j]]) for j in np.flatnonzero(flagged & marker[src] & seen.any(0))})
+    assert not wrong, f"markers flagged as computed: {wrong}"
+    # The computed partners of single markers, and the segment origins, are found (all but
+    # fragments too short to tell: under a quarter of a second).
+    # TRXO, LCLP and RCLP coincide (one point, whichever column kept it).
+    for group in (["LFEO"], ["RFEO"], ["PELO"], ["TRXO", "LCLP", "RCLP"]):
+        cols = np.flatnonzero(np.isin(names[src], group))
+        left = int(seen[:, cols[~flagged[cols]]].sum())
+        assert left <= 0.05 * seen[:, cols].sum(), f"{group}: {left} samples not flagged"
