@@ -313,7 +313,7 @@ class _Samples:
 
 
 def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: SubjectModel, n_markers,
-                      options: LabelOptions, samples: _Samples | None = None):
+                      options: LabelOptions, samples: _Samples | None = None, last: dict | None = None):
     """Rounds of: predict every marker from the labeled ones, give unlabeled fragments the label they fit.
 
     A labeled fragment whose samples stray far from its prediction is
@@ -321,6 +321,10 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     it follows (robust mean distance within the marker's gate), unless
     that marker is already seen in any of its frames, or a second marker is
     predicted about as close (ambiguous).
+
+    ``last``, when given, receives the last prediction made and the
+    assignment and model it was made from (``"assign"``, ``"pred"``,
+    ``"model"``), for :func:`_sample_confidence` to reuse.
     """
     o = options
     n_frames = points.shape[0]
@@ -333,6 +337,8 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     for it in range(o.max_iter):
         assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
         pred = model.predict(_gather(points, assign))
+        if last is not None:
+            last.update(assign=assign, pred=pred, model=model)
         changed = False
         lab_s = frag_label[sm.fid]
         is_lab = lab_s >= 0
@@ -414,10 +420,17 @@ def _gather(points, assign):
     return out
 
 
-def _sample_confidence(points, assign, frag_conf, frags, model: SubjectModel, options: LabelOptions):
-    """Per-sample confidence: fragment confidence, lowered where the sample strays from its prediction."""
+def _sample_confidence(points, assign, frag_conf, frags, model: SubjectModel, options: LabelOptions,
+                       last: dict | None = None):
+    """Per-sample confidence: fragment confidence, lowered where the sample strays from its prediction.
+
+    ``last``: a prediction :func:`_assign_fragments` made, used when it was made by this
+    model from this very assignment (the prediction is a function of the two)."""
     lab = _gather(points, assign)
-    pred = model.predict(lab)
+    if last and last.get("model") is model and np.array_equal(last["assign"], assign):
+        pred = last["pred"]
+    else:
+        pred = model.predict(lab)
     d = np.linalg.norm(lab - pred, axis=-1)
     gate = np.clip(3.0 * np.nan_to_num(model.err_mm, nan=10.0) + 6.0, options.gate_floor_mm, options.gate_cap_mm)
     local = np.exp(-0.5 * (d / np.maximum(gate / 2, 1.0)) ** 2)
@@ -501,15 +514,17 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     fb = _template_fallback(template, cal.match.scale)
     model = SubjectModel.fit(lab, fallback=fb)
     smp = _Samples(p, frags)
+    last: dict = {}
     before = set(np.unique(frag_label[frag_label >= 0]).tolist())
-    frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp)
+    frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp, last)
     if set(np.unique(frag_label[frag_label >= 0]).tolist()) - before:
         # Markers first seen outside the calibration: refit on everything labeled, one more pass.
         assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
         model = SubjectModel.fit(_gather(p, assign), fallback=fb)
-        frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp)
+        frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp,
+                                                  last)
     assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
-    conf = _sample_confidence(p, assign, frag_conf, frags, model, o)
+    conf = _sample_confidence(p, assign, frag_conf, frags, model, o, last)
     timings["labeling"] = time.perf_counter() - t
     return _result(template, cal, assign, conf, method, timings, n_frames, n_cols, frags, tpts, n_dup, computed)
 

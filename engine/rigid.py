@@ -12,7 +12,7 @@ __all__ = ["fit_transform", "apply_transform", "procrustes_mean"]
 
 
 def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weights=None,
-                  min_points: int = 3):
+                  min_points: int = 3, compute_rms: bool = True):
     """Fit ``dst ≈ s * R @ src + t`` for every batch.
 
     Parameters
@@ -25,6 +25,9 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
         Non-negative point weights.
     min_points : int
         Batches with fewer valid points get NaN results.
+    compute_rms : bool
+        Compute the residual (else ``rms`` is None: a caller that only applies
+        the transform saves that pass over the points).
 
     Returns
     -------
@@ -32,8 +35,9 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
         Proper rotations (det = +1).
     t : ndarray of shape (..., 3)
     s : ndarray of shape (...)
-    rms : ndarray of shape (...)
-        Root-mean-square residual over the valid points, in dst units.
+    rms : ndarray of shape (...), or None
+        Root-mean-square residual over the valid points, in dst units (None
+        with ``compute_rms=False``).
     """
     src = np.asarray(src, dtype=float)
     dst = np.asarray(dst, dtype=float)
@@ -89,15 +93,18 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     else:
         s = np.ones(wsum.shape)
     t = cb - s[..., None] * np.matmul(r, ca[..., None])[..., 0]
-    pred = s[..., None, None] * np.matmul(a, np.swapaxes(r, -1, -2)) + t[..., None, :]
-    res = ((pred - b) ** 2).sum(-1)
-    rms = np.sqrt((w * res).sum(-1) / safe_w)
+    rms = None
+    if compute_rms:
+        pred = s[..., None, None] * np.matmul(a, np.swapaxes(r, -1, -2)) + t[..., None, :]
+        res = ((pred - b) ** 2).sum(-1)
+        rms = np.sqrt((w * res).sum(-1) / safe_w)
     nan = ~ok
     if np.any(nan):
         r = np.where(nan[..., None, None], np.nan, r)
         t = np.where(nan[..., None], np.nan, t)
         s = np.where(nan, np.nan, s)
-        rms = np.where(nan, np.nan, rms)
+        if rms is not None:
+            rms = np.where(nan, np.nan, rms)
     return r, t, s, rms
 
 
@@ -141,6 +148,24 @@ def _adjugate4(m):
     return out, det
 
 
+def _det4(m):
+    """Determinants of (B, 4, 4) matrices (the 2x2-minor expansion of :func:`_adjugate4`)."""
+    a = [[m[:, i, j] for j in range(4)] for i in range(4)]
+    s0 = a[0][0] * a[1][1] - a[1][0] * a[0][1]
+    s1 = a[0][0] * a[1][2] - a[1][0] * a[0][2]
+    s2 = a[0][0] * a[1][3] - a[1][0] * a[0][3]
+    s3 = a[0][1] * a[1][2] - a[1][1] * a[0][2]
+    s4 = a[0][1] * a[1][3] - a[1][1] * a[0][3]
+    s5 = a[0][2] * a[1][3] - a[1][2] * a[0][3]
+    c5 = a[2][2] * a[3][3] - a[3][2] * a[2][3]
+    c4 = a[2][1] * a[3][3] - a[3][1] * a[2][3]
+    c3 = a[2][1] * a[3][2] - a[3][1] * a[2][2]
+    c2 = a[2][0] * a[3][3] - a[3][0] * a[2][3]
+    c1 = a[2][0] * a[3][2] - a[3][0] * a[2][2]
+    c0 = a[2][0] * a[3][1] - a[3][0] * a[2][1]
+    return s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+
+
 def _top_eigenpair(n4, upper):
     """Largest eigenvalue and its unit eigenvector of traceless symmetric 4x4 matrices.
 
@@ -164,7 +189,7 @@ def _top_eigenpair(n4, upper):
     n2 = np.matmul(n, n)
     c2 = -0.5 * np.einsum("bii->b", n2)
     c1 = -np.einsum("bij,bji->b", n2, n) / 3.0
-    _, c0 = _adjugate4(n)
+    c0 = _det4(n)
     for _ in range(60):
         l2 = lam * lam
         p = l2 * l2 + c2 * l2 + c1 * lam + c0

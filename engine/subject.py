@@ -285,7 +285,7 @@ class SubjectModel:
             idx = np.array([self.partners[k] for k in members])              # (G, n_p)
             local = np.stack([self.local_mm[k] for k in members])             # (G, 1 + n_p, 3)
             x = p[:, idx]                                                      # (f, G, n_p, 3)
-            r, t, s, _ = fit_transform(np.broadcast_to(local[:, 1:], x.shape), x)
+            r, t, s, _ = fit_transform(np.broadcast_to(local[:, 1:], x.shape), x, compute_rms=False)
             pred = np.einsum("fgij,gj->fgi", r, local[:, 0]) + t
             out[:, members] = pred
         return out[0] if single else out
