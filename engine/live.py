@@ -409,7 +409,7 @@ def _template_prediction(template: Template, k: int, frames_mm: np.ndarray, seen
     subject = procrustes_mean(sub[full])
     if np.isnan(subject).any():
         return None
-    r, t, sc, _ = fit_transform(sm.shape_mm[[a for a, _ in others]], subject, scale=True)
+    r, t, sc, _ = fit_transform(sm.shape_mm[[a for a, _ in others]], subject, scale=True, compute_rms=False)
     if not np.isfinite(sc):
         return None
     own = apply_transform(r, t, sc, sm.shape_mm[a_k][None])[0]

@@ -285,7 +285,8 @@ class _Matcher:
             return None
         x = self.x[:, tr[ok]]
         w = np.where(self.variable[idx[ok]], self.o.variable_weight, 1.0)
-        r, t, s, _ = fit_transform(np.broadcast_to(sm.shape_mm[ok], x.shape), x, scale=True, weights=w)
+        r, t, s, _ = fit_transform(np.broadcast_to(sm.shape_mm[ok], x.shape), x, scale=True, weights=w,
+                                   compute_rms=False)
         s = np.full_like(s, scale if scale else nanmedian(s))
         return r, t, s
 
@@ -833,7 +834,8 @@ def _root_scale(mt: _Matcher, template: Template, seg, tracks):
     trs = [tracks[sidx[i]] for i in idx]
     x = mt.x[:, trs]
     w = np.where(mt.variable[sidx[idx]], mt.o.variable_weight, 1.0)
-    _, _, s, _ = fit_transform(np.broadcast_to(sm.shape_mm[idx], x.shape), x, scale=True, weights=w)
+    _, _, s, _ = fit_transform(np.broadcast_to(sm.shape_mm[idx], x.shape), x, scale=True, weights=w,
+                               compute_rms=False)
     return float(nanmedian(s))
 
 

@@ -272,7 +272,7 @@ def procrustes_mean(points: np.ndarray, *, n_iter: int = 3, min_points: int = 3)
     for _ in range(n_iter):
         ref_c = ref - np.nanmean(ref, axis=0)
         r, t, s, _ = fit_transform(p[usable], np.where(np.isnan(ref_c), np.nan, ref_c)[None],
-                                   min_points=min(min_points, m))
+                                   min_points=min(min_points, m), compute_rms=False)
         good = ~np.isnan(s)
         if not good.any():
             break

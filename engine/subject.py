@@ -48,7 +48,7 @@ def _prediction_errors(ks, sets, ev):
     rows = np.arange(b)
     ref = x[rows, first]                                   # (B, j, 3)
     ref_t = target[rows, first]                            # (B, 3)
-    r, t, s, _ = fit_transform(ref[:, None], x)
+    r, t, s, _ = fit_transform(ref[:, None], x, compute_rms=False)
     pred = s[..., None] * np.einsum("bfij,bj->bfi", r, ref_t) + t
     e = np.linalg.norm(pred - target, axis=-1)             # (B, f); NaN where not visible
     e = np.where(tv & np.isfinite(e), e, np.nan)
@@ -141,7 +141,7 @@ def _procrustes_means(q, sets, *, n_iter: int = 3):
     ref = pts[np.arange(len(sets)), np.argmax(nvis, axis=1)]        # (B, size, 3)
     for _ in range(n_iter):
         ref_c = ref - np.nanmean(ref, axis=1, keepdims=True)
-        r, t, s, _ = fit_transform(pts, ref_c[:, None], min_points=3)
+        r, t, s, _ = fit_transform(pts, ref_c[:, None], min_points=3, compute_rms=False)
         good = ~np.isnan(s) & usable
         aligned = apply_transform(np.where(good[..., None, None], r, np.nan), t, 1.0, pts)
         new = np.nanmean(aligned, axis=1)

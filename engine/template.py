@@ -244,7 +244,7 @@ def _context_of(ms: MarkerSet, seg_name: str, shapes: dict) -> str | None:
 
 def _frames_of(shape, pts):
     """Per-frame rigid transform of a reference shape onto observed points."""
-    r, t, _, _ = fit_transform(np.broadcast_to(shape, pts.shape), pts)
+    r, t, _, _ = fit_transform(np.broadcast_to(shape, pts.shape), pts, compute_rms=False)
     return r, t
 
 
@@ -297,7 +297,7 @@ def parent_centre(parent_shape_mm: np.ndarray, parent_points_mm: np.ndarray) -> 
     ok = ~np.isnan(parent_shape_mm[:, 0])
     if ok.sum() >= 3:
         x = parent_points_mm[:, ok]
-        _, t, _, _ = fit_transform(np.broadcast_to(parent_shape_mm[ok], x.shape), x)
+        _, t, _, _ = fit_transform(np.broadcast_to(parent_shape_mm[ok], x.shape), x, compute_rms=False)
         if not np.isnan(t).all():
             with np.errstate(invalid="ignore"):
                 fallback = np.nanmean(parent_points_mm, axis=1)
