@@ -1927,10 +1927,14 @@ class LiveLabeler:
             return
         if self._stuck_since < 0:
             self._stuck_since = frame
+        # A quarter of the window is enough to try (a resumed labeler has no history: its
+        # first attempt comes 0.1 s in); a window not yet full is tried again sooner.
+        have = len(self._recent)
         if (frame - self._stuck_since < self._frames_for(o.relabel_after_s) or frame < self._next_relabel
-                or len(self._recent) < self._recent.frames.maxlen // 2):
+                or have < self._recent.frames.maxlen // 4):
             return
-        self._next_relabel = frame + 2 * self._frames_for(o.relabel_window_s)
+        full = have >= self._recent.frames.maxlen
+        self._next_relabel = frame + (2 if full else 1) * self._frames_for(o.relabel_window_s)
         points, col_ids = self._recent.dense()
         template = self._cal.subject_template if self._cal.subject_template is not None else self.template
         args = (points, col_ids, template, self.rate_hz_ / self._decimation)
