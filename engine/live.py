@@ -245,6 +245,13 @@ class LiveOptions:
         daemon: after publishing); what they find applies from the next frame
         on (a confirmed drift keeps its label one frame longer).  A check left
         pending runs at the start of the next ``push``.
+    prefit_below_hz : float
+        With ``defer_checks``, at frame rates up to this, :meth:`maintain` also
+        fits the partners of the markers missing in the frame just published,
+        so that a marker reappearing in the next frame is matched without a
+        rigid fit of its own on that frame's latency (at 120 Hz every frame
+        runs cold, and that fit is most of the slowest frames). Above it the
+        frames come too fast for the spare time, and run warm anyway.
     """
 
     default_rate_hz: float = DEFAULT_RATE_HZ
@@ -284,6 +291,7 @@ class LiveOptions:
     tracker_max_missing_frames: int = 2
     background: bool = True
     defer_checks: bool = False
+    prefit_below_hz: float = 400.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -313,6 +321,18 @@ class LiveOptions:
 # ---------------------------------------------------------------------------
 # vectorised per-frame predictor
 # ---------------------------------------------------------------------------
+
+
+_EPS = np.zeros((3, 3, 3))
+_EPS[0, 1, 2] = _EPS[1, 2, 0] = _EPS[2, 0, 1] = 1.0
+_EPS[0, 2, 1] = _EPS[2, 1, 0] = _EPS[1, 0, 2] = -1.0
+_EPS.setflags(write=False)
+"""The Levi-Civita symbol: ``einsum("ijk,j,k->i", _EPS, a, b)`` is ``a x b``."""
+_EYE9 = np.eye(3).reshape(9)
+# Cofactors c00 c01 c02 c11 c12 c22 of a symmetric 3x3 matrix stored row-major (9,):
+# c = m[i] * m[j] - m[k] * m[l]; the adjugate, row-major, from them.
+_COF = np.array([[4, 5, 1, 0, 1, 0], [8, 2, 5, 8, 2, 4], [5, 1, 4, 2, 0, 1], [5, 8, 2, 2, 5, 1]])
+_ADJ = np.array([0, 1, 2, 1, 3, 4, 2, 4, 5])
 
 
 def _kabsch(src: np.ndarray, dst: np.ndarray, weight: np.ndarray):
@@ -466,6 +486,9 @@ class _Predictor:
         self.err_mm = np.where(self.can, self.err_mm, np.inf)
         # Verification only looks at the steadiest partners.
         self.rigid_mm = 3.0
+        # A prediction carried on from the frame before (predict_moved) needs its partners to
+        # fit a small rigid rotation to this (mm per partner).
+        self.moved_tol_mm = 2.0
         self.std_mm = np.where(self.real, self.std_mm, np.inf)
         # Verification looks at (up to) the five steadiest partners; missing slots have a NaN mean.
         c = min(5, k_max)
@@ -655,9 +678,10 @@ class _Predictor:
         use = visible & (std <= np.maximum(1.5 * s3, self.rigid_mm))
         return np.where(use, weight, 0.0)
 
-    def predict(self, pos_ext: np.ndarray, markers: np.ndarray) -> np.ndarray:
-        """Predict markers (one frame) from their visible partners; (len(markers), 3), NaN if < 3."""
-        markers = np.asarray(markers, dtype=np.intp)
+    def fit_frame(self, pos_ext: np.ndarray, markers: np.ndarray):
+        """The rigid fit behind :meth:`predict`: R (M, 3, 3), the partners' local centroid
+        cs (M, 3), their observed centroid cd (M, 3), the partner weights w (M, K) and the
+        number of partners used n (M,)."""
         x = pos_ext[self.partners[markers]]                       # (M, K, 3)
         visible = self.real[markers] & ~np.isnan(x[..., 0])
         std = self.std_mm[markers]
@@ -668,9 +692,49 @@ class _Predictor:
         use = visible & (std <= np.maximum(1.5 * s3, self.rigid_mm)[:, None])
         w = np.where(use, self.weight[markers], 0.0)
         r, cs, cd, n = _kabsch(self.src[markers], x, w)
+        return r, cs, cd, w, n
+
+    def predict(self, pos_ext: np.ndarray, markers: np.ndarray) -> np.ndarray:
+        """Predict markers (one frame) from their visible partners; (len(markers), 3), NaN if < 3."""
+        markers = np.asarray(markers, dtype=np.intp)
+        r, cs, cd, _, n = self.fit_frame(pos_ext, markers)
         pred = cd + (r @ (self.own[markers] - cs)[:, :, None])[:, :, 0]
         pred[n < 3] = np.nan
         return pred
+
+    def predict_moved(self, pos_ext: np.ndarray, markers: np.ndarray, before_ext: np.ndarray,
+                      pred_before: np.ndarray, centre_before: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Predict markers from their prediction in the frame before and how their partners
+        moved since, without a fit (no LAPACK call but a 3x3 solve): the partners' weighted
+        centroid now, and the small rotation that carries their configuration then
+        (``before_ext``, centred on ``centre_before``) onto theirs now, by linearised least
+        squares, applied to second order.  ``w`` (M, K): the partner weights of the fit made
+        then; those partners must all be seen in both frames (the caller checks)."""
+        pk = self.partners[markers]
+        wk = w[..., None]
+        x1 = np.where(wk > 0, pos_ext[pk], 0.0)
+        x0 = np.where(wk > 0, before_ext[pk], 0.0)
+        c1 = (x1 * wk).sum(axis=1) / w.sum(axis=1)[:, None]
+        a = (x0 - centre_before[:, None]) * (wk > 0)
+        b = x1 - c1[:, None]
+        # sum w (|a|^2 I - a a^T) theta = sum w (a x b)
+        s = np.einsum("mk,mki,mkj->mij", w, a, a).reshape(-1, 9)
+        lhs = s[:, [0, 4, 8]].sum(axis=1)[:, None] * _EYE9 - s          # (M, 9), symmetric
+        rhs = np.einsum("ijk,mnj,mnk,mn->mi", _EPS, a, b, w)
+        # Solved by its adjugate (cofactors of a symmetric 3x3: few calls, no LAPACK).
+        cof = lhs[:, _COF[0]] * lhs[:, _COF[1]] - lhs[:, _COF[2]] * lhs[:, _COF[3]]   # (M, 6)
+        det = (lhs[:, :3] * cof[:, :3]).sum(axis=1)
+        theta = (cof[:, _ADJ].reshape(-1, 3, 3) @ rhs[..., None])[..., 0] / det[:, None]
+        v = pred_before - centre_before
+        tv = np.einsum("ijk,mj,mk->mi", _EPS, theta, v)
+        ttv = np.einsum("ijk,mj,mk->mi", _EPS, theta, tv)
+        out = c1 + v + tv + 0.5 * ttv
+        # The partners must have moved as one rigid body by a small rotation: not so (a
+        # partner relabeled between the frames, a fast turn) gives NaN, for a full fit.
+        res = b - a - np.einsum("ijk,mj,mnk->mni", _EPS, theta, a)
+        off = ((w > 0) & (np.einsum("mni,mni->mn", res, res) > self.moved_tol_mm ** 2)).any(axis=1)
+        out[off | ~np.isfinite(out[:, 0])] = np.nan
+        return out
 
     def predict_frames(self, pos_ext: np.ndarray) -> np.ndarray:
         """Predict every marker in every frame: pos_ext (F, n_markers + 1, 3) -> (F, n_markers, 3)."""
@@ -1443,6 +1507,9 @@ class LiveLabeler:
         self._pending_extend = None
         self._pending_confirm = None
         self._force_match = False
+        # Rigid fits of the markers missing in the last frame (made after publishing, in
+        # maintain()): a marker that reappears is matched from them without a fit.
+        self._fits: tuple | None = None
 
     def _decimation_for(self, rate_hz: float) -> int:
         return max(1, int(math.ceil(self.calibration_max_s * rate_hz / self.options.max_buffer_frames)))
@@ -1568,6 +1635,27 @@ class LiveLabeler:
         if extend is not None:
             p, rows, vids, index, pos_ext, mk_rows, frame = extend
             self._extend_done(self._extend(p, rows, vids, index, pos_ext, mk_rows, frame), frame)
+        if self.options.defer_checks and self.rate_hz_ <= self.options.prefit_below_hz:
+            self._fit_missing()
+        else:
+            self._fits = None
+
+    def _fit_missing(self) -> None:
+        """Fit the partners of the markers missing in the last frame (see ``_fits``)."""
+        prev, pred = self._prev, self._pred
+        self._fits = None
+        if prev is None:
+            return
+        missing = np.flatnonzero(np.isnan(prev[:, 0]) & pred.can)
+        if missing.size == 0:
+            return
+        pos_ext = np.concatenate([prev, np.full((1, 3), np.nan)])
+        r, cs, cd, w, n = pred.fit_frame(pos_ext, missing)
+        ok = n >= 3
+        slot = np.full(self._m, -1, dtype=np.intp)
+        slot[missing[ok]] = np.arange(int(ok.sum()))
+        at = cd[ok] + (r[ok] @ (pred.own[missing[ok]] - cs[ok])[:, :, None])[:, :, 0]
+        self._fits = (self.n_frames_ - 1, pred, slot, at, cd[ok], w[ok], pos_ext)
 
     def recalibrate(self) -> None:
         """Drop the calibration (a running one included) and start a new calibration window."""
@@ -2344,7 +2432,7 @@ class LiveLabeler:
         rig_ok = (cnt >= 3) & pred.can[missing]
         rig = missing[rig_ok]
         if rig.size:
-            pr = pred.predict(pos_ext, rig)
+            pr = self._predict_missing(pos_ext, rig, frame)
             ok = ~np.isnan(pr[:, 0])
             mk, pr = rig[ok], pr[ok]
             gate = self._gate[mk]
@@ -2393,6 +2481,35 @@ class LiveLabeler:
         self._res_base[ks] = np.nan
         self._rebuild_lookup()
         return ks, cost[r, c]
+
+    def _predict_missing(self, pos_ext: np.ndarray, markers: np.ndarray, frame: int) -> np.ndarray:
+        """:meth:`_Predictor.predict` of missing markers; those fitted after the last frame
+        (``_fits``) whose partners are all seen in both frames are carried on by how their
+        partners moved (:meth:`_Predictor.predict_moved`): no rigid fit on this frame's
+        latency.  On cmu_02_05 (1 % occluded, 120 Hz) within 0.1 mm of the full fit."""
+        pred = self._pred
+        fits = self._fits
+        if fits is None or fits[0] != frame - 1 or fits[1] is not pred:
+            return pred.predict(pos_ext, markers)
+        _, _, slot, at_before, centre, w, before_ext = fits
+        at = slot[markers]
+        have = at >= 0
+        if have.any():
+            pk = pred.partners[markers[have]]
+            seen = ~np.isnan(pos_ext[pk, 0]) & ~np.isnan(before_ext[pk, 0])
+            have[have] = ((w[at[have]] > 0) <= seen).all(axis=1)
+        if not have.any():
+            return pred.predict(pos_ext, markers)
+        out = np.empty((markers.size, 3))
+        if not have.all():
+            out[~have] = pred.predict(pos_ext, markers[~have])
+        i = at[have]
+        moved = pred.predict_moved(pos_ext, markers[have], before_ext, at_before[i], centre[i], w[i])
+        redo = np.isnan(moved[:, 0])
+        if redo.any():
+            moved[redo] = pred.predict(pos_ext, markers[have][redo])
+        out[have] = moved
+        return out
 
     @staticmethod
     def _wide_matches(cost, gate, wide, r, c):

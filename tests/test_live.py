@@ -614,3 +614,43 @@ def test_kabsch_matches_the_textbook_fit_and_is_a_proper_rotation(case):
         exact = src @ np.swapaxes(q, 1, 2)
         r2, *_ = _kabsch(src, exact, weight)
         np.testing.assert_allclose(r2, q, atol=1e-9)
+
+
+def test_reappearing_markers_are_matched_from_the_fit_made_after_the_last_frame(template, trial, saved,
+                                                                                monkeypatch):
+    """With defer_checks, maintain() fits the partners of the missing markers so that a marker
+    reappearing in the next frame needs no fit on that frame's latency: its prediction stays
+    within a few mm of the full fit, the labels are those of the full fit, and a fit is only
+    used on the very next frame, by the predictor that made it."""
+    from kdlabel.engine.live import LiveLabeler as Live
+
+    rest = trial.points_mm[int(14 * RATE):int(20 * RATE)]
+    rng = np.random.default_rng(11)
+    p = occlude(rest, rng=rng, rate_hz=RATE, episodes_per_s=0.3, min_episode_s=0.05, max_episode_s=0.3)
+    used, gaps = [], []
+    orig = Live._predict_missing
+
+    def spy(self, pos_ext, markers, frame):
+        got = orig(self, pos_ext, markers, frame)
+        if self._fits is not None and self._fits[0] == frame - 1 and self._fits[1] is self._pred:
+            full = self._pred.predict(pos_ext, markers)
+            used.append(markers.size)
+            gaps.append(np.nanmax(np.linalg.norm(got - full, axis=1)))
+        return got
+
+    runs = {}
+    for prefit in (400.0, 0.0):
+        monkeypatch.setattr(Live, "_predict_missing", spy)
+        lab = Live.from_state_dict(template, saved, background=False, defer_checks=True, prefit_below_hz=prefit)
+        runs[prefit] = stream(lab, p.points_mm, p.truth, rng=np.random.default_rng(5), frame0=int(14 * RATE))
+        if prefit:
+            n_used, worst = len(used), max(gaps, default=0.0)
+        else:
+            assert len(used) == n_used, "fits used with prefit_below_hz=0"
+    assert n_used >= 5, f"only {n_used} matches used a fit from the frame before"
+    assert worst < 2.0, f"prediction {worst:.1f} mm from the full fit"
+    on, off = runs[400.0], runs[0.0]
+    same = (on.got == off.got).mean()
+    assert same >= 0.999, f"labels differ from the full fit's in {100 * (1 - same):.2f} % of marker-frames"
+    correct, false = on.rates(start=5)
+    assert correct >= 0.97 and false <= 0.005, (correct, false)
