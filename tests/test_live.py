@@ -654,3 +654,24 @@ def test_reappearing_markers_are_matched_from_the_fit_made_after_the_last_frame(
     assert same >= 0.999, f"labels differ from the full fit's in {100 * (1 - same):.2f} % of marker-frames"
     correct, false = on.rates(start=5)
     assert correct >= 0.97 and false <= 0.005, (correct, false)
+
+
+def test_carried_prediction_refuses_partners_that_did_not_move_rigidly(template, trial, saved):
+    """predict_moved gives the full fit's prediction for a rigid motion between two frames,
+    and NaN (a full fit instead) when a partner changed points in between."""
+    lab = LiveLabeler.from_state_dict(template, saved, background=False)
+    pred = lab._pred
+    f = int(15 * RATE)
+    before, now = (np.concatenate([trial.points_mm[g], np.full((1, 3), np.nan)]) for g in (f, f + 1))
+    k = int(np.flatnonzero(pred.can)[0])
+    mk = np.array([k])
+    r, cs, cd, w, n = pred.fit_frame(before, mk)
+    at = cd + (r @ (pred.own[mk] - cs)[:, :, None])[:, :, 0]
+    got = pred.predict_moved(now, mk, before, at, cd, w)
+    np.testing.assert_allclose(got, pred.predict(now, mk), atol=0.5)
+    # One of its weighted partners takes another marker's point in the new frame.
+    j = pred.partners[k][np.flatnonzero(w[0] > 0)[0]]
+    other = next(i for i in range(M) if i != j and i != k and i not in pred.partners[k])
+    moved = now.copy()
+    moved[j] = now[other]
+    assert np.isnan(pred.predict_moved(moved, mk, before, at, cd, w)).all()
