@@ -112,21 +112,38 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
 _QCP_MIN_BATCH = 400
 
 
+def _minors4(m):
+    """Entries of (B, 4, 4) matrices, and the 2x2 minors of their top two rows (s0..s5) and
+    of their bottom two rows (c0..c5, in the complementary order) for Laplace's expansion."""
+    a = [[m[:, i, j] for j in range(4)] for i in range(4)]
+    s = (a[0][0] * a[1][1] - a[1][0] * a[0][1],
+         a[0][0] * a[1][2] - a[1][0] * a[0][2],
+         a[0][0] * a[1][3] - a[1][0] * a[0][3],
+         a[0][1] * a[1][2] - a[1][1] * a[0][2],
+         a[0][1] * a[1][3] - a[1][1] * a[0][3],
+         a[0][2] * a[1][3] - a[1][2] * a[0][3])
+    c = (a[2][0] * a[3][1] - a[3][0] * a[2][1],
+         a[2][0] * a[3][2] - a[3][0] * a[2][2],
+         a[2][0] * a[3][3] - a[3][0] * a[2][3],
+         a[2][1] * a[3][2] - a[3][1] * a[2][2],
+         a[2][1] * a[3][3] - a[3][1] * a[2][3],
+         a[2][2] * a[3][3] - a[3][2] * a[2][3])
+    return a, s, c
+
+
+def _det_from_minors(s, c):
+    return s[0] * c[5] - s[1] * c[4] + s[2] * c[3] + s[3] * c[2] - s[4] * c[1] + s[5] * c[0]
+
+
+def _det4(m):
+    """Determinants of (B, 4, 4) matrices (Laplace's expansion in 2x2 minors)."""
+    _, s, c = _minors4(m)
+    return _det_from_minors(s, c)
+
+
 def _adjugate4(m):
     """Adjugate of (B, 4, 4) matrices (explicit 2x2-minor expansion) and their determinants."""
-    a = [[m[:, i, j] for j in range(4)] for i in range(4)]
-    s0 = a[0][0] * a[1][1] - a[1][0] * a[0][1]
-    s1 = a[0][0] * a[1][2] - a[1][0] * a[0][2]
-    s2 = a[0][0] * a[1][3] - a[1][0] * a[0][3]
-    s3 = a[0][1] * a[1][2] - a[1][1] * a[0][2]
-    s4 = a[0][1] * a[1][3] - a[1][1] * a[0][3]
-    s5 = a[0][2] * a[1][3] - a[1][2] * a[0][3]
-    c5 = a[2][2] * a[3][3] - a[3][2] * a[2][3]
-    c4 = a[2][1] * a[3][3] - a[3][1] * a[2][3]
-    c3 = a[2][1] * a[3][2] - a[3][1] * a[2][2]
-    c2 = a[2][0] * a[3][3] - a[3][0] * a[2][3]
-    c1 = a[2][0] * a[3][2] - a[3][0] * a[2][2]
-    c0 = a[2][0] * a[3][1] - a[3][0] * a[2][1]
+    a, (s0, s1, s2, s3, s4, s5), (c0, c1, c2, c3, c4, c5) = _minors4(m)
     out = np.empty(m.shape)
     out[:, 0, 0] = a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3
     out[:, 0, 1] = -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3
@@ -144,26 +161,7 @@ def _adjugate4(m):
     out[:, 3, 1] = a[0][0] * c3 - a[0][1] * c1 + a[0][2] * c0
     out[:, 3, 2] = -a[3][0] * s3 + a[3][1] * s1 - a[3][2] * s0
     out[:, 3, 3] = a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0
-    det = s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
-    return out, det
-
-
-def _det4(m):
-    """Determinants of (B, 4, 4) matrices (the 2x2-minor expansion of :func:`_adjugate4`)."""
-    a = [[m[:, i, j] for j in range(4)] for i in range(4)]
-    s0 = a[0][0] * a[1][1] - a[1][0] * a[0][1]
-    s1 = a[0][0] * a[1][2] - a[1][0] * a[0][2]
-    s2 = a[0][0] * a[1][3] - a[1][0] * a[0][3]
-    s3 = a[0][1] * a[1][2] - a[1][1] * a[0][2]
-    s4 = a[0][1] * a[1][3] - a[1][1] * a[0][3]
-    s5 = a[0][2] * a[1][3] - a[1][2] * a[0][3]
-    c5 = a[2][2] * a[3][3] - a[3][2] * a[2][3]
-    c4 = a[2][1] * a[3][3] - a[3][1] * a[2][3]
-    c3 = a[2][1] * a[3][2] - a[3][1] * a[2][2]
-    c2 = a[2][0] * a[3][3] - a[3][0] * a[2][3]
-    c1 = a[2][0] * a[3][2] - a[3][0] * a[2][2]
-    c0 = a[2][0] * a[3][1] - a[3][0] * a[2][1]
-    return s0 * c5 - s1 * c4 + s2 * c3 + s3 * c2 - s4 * c1 + s5 * c0
+    return out, _det_from_minors((s0, s1, s2, s3, s4, s5), (c0, c1, c2, c3, c4, c5))
 
 
 def _top_eigenpair(n4, upper):
