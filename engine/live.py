@@ -1646,7 +1646,9 @@ class LiveLabeler:
         self._fits = None
         if prev is None:
             return
-        missing = np.flatnonzero(np.isnan(prev[:, 0]) & pred.can)
+        seen_ext = np.append(~np.isnan(prev[:, 0]), False)
+        missing = np.flatnonzero(~seen_ext[:-1] & pred.can)
+        missing = missing[pred.n_visible_partners(seen_ext, missing) >= 3]
         if missing.size == 0:
             return
         pos_ext = np.concatenate([prev, np.full((1, 3), np.nan)])
@@ -2428,7 +2430,7 @@ class LiveLabeler:
         o = self.options
         pred = self._pred
         seen_ext = np.append(index >= 0, False)
-        cnt = (pred.real[missing] & seen_ext[pred.partners[missing]]).sum(axis=1)
+        cnt = pred.n_visible_partners(seen_ext, missing)
         rig_ok = (cnt >= 3) & pred.can[missing]
         rig = missing[rig_ok]
         if rig.size:
@@ -2486,7 +2488,8 @@ class LiveLabeler:
         """:meth:`_Predictor.predict` of missing markers; those fitted after the last frame
         (``_fits``) whose partners are all seen in both frames are carried on by how their
         partners moved (:meth:`_Predictor.predict_moved`): no rigid fit on this frame's
-        latency.  On cmu_02_05 (1 % occluded, 120 Hz) within 0.1 mm of the full fit."""
+        latency.  On cmu_02_05 (1 % occluded, 120 Hz) within 0.5 mm of the full fit (median
+        0.01 mm)."""
         pred = self._pred
         fits = self._fits
         if fits is None or fits[0] != frame - 1 or fits[1] is not pred:
