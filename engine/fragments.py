@@ -365,8 +365,9 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # frame are the ends of a computed frame's axes (a segment's anterior, lateral and proximal
     # axis points around its origin). Two alone may be markers with the common point computed
     # between them (a wrist centre between two styloid markers): those are left alone.
-    # Sampled densely enough that a fragment of a tenth of the frames still counts (trials may
-    # come cut into fragments of half a second): equal-distance rules are exact, few samples do.
+    # Every sampled frame counts, and a candidate needs to be seen with o in a twentieth of
+    # them (at most min_count): trials may come cut into half-second fragments, and the
+    # equal-distance test is exact, so that few frames do.
     need = min(min_count, max(2, q.shape[0] // 20))
     mean_d = np.where(np.isnan(mean), np.inf, mean)
     not_self = ~np.eye(n, dtype=bool)
