@@ -1906,6 +1906,7 @@ class LiveLabeler:
         self._relabel_job: _Job | None = None
         self._stuck_since = -1
         self._next_relabel = 0
+        self._relabel_backoff = 1
         if cal.labeled_mm is not None and cal.labeled_mm.shape[0]:
             f = cal.labeled_mm.shape[0]
             take = np.unique(np.linspace(0, f - 1, min(f, o.refine_frames // 2)).round().astype(int))
@@ -2011,7 +2012,11 @@ class LiveLabeler:
                 self._settle(job.result, job.error, functools.partial(self._adopt_relabel, frame=frame),
                              self._relabel_failed)
             return
-        stuck = rows.size - n_seen >= 3 and self._pred.n_can - n_seen >= 3
+        # Stuck: markers missing while points stay unlabeled. Many of each (a limb the
+        # per-frame search cannot find) is tried at once; one or two (a loose marker that took
+        # a missing rigid marker's point, the point it left unlabeled) too, backing off while
+        # relabeling finds nothing (an occluded marker beside a ghost).
+        stuck = rows.size - n_seen >= 1 and self._pred.n_can - n_seen >= 1
         if not stuck:
             self._stuck_since = -1
             return
@@ -2024,7 +2029,9 @@ class LiveLabeler:
                 or have < self._recent.frames.maxlen // 4):
             return
         full = have >= self._recent.frames.maxlen
-        self._next_relabel = frame + (2 if full else 1) * self._frames_for(o.relabel_window_s)
+        few = rows.size - n_seen < 3 or self._pred.n_can - n_seen < 3
+        wait = (2 if full else 1) * (self._relabel_backoff if few else 1)
+        self._next_relabel = frame + wait * self._frames_for(o.relabel_window_s)
         points, col_ids = self._recent.dense()
         template = self._cal.subject_template if self._cal.subject_template is not None else self.template
         args = (points, col_ids, template, self.rate_hz_ / self._decimation)
@@ -2048,6 +2055,7 @@ class LiveLabeler:
         if len(common) < 6 or agree < 0.9 * len(common):
             logger.info("live labeler: relabeling agrees on %d of %d labeled tracks; not used",
                         agree, len(common))
+            self._relabel_backoff = min(2 * self._relabel_backoff, 8)
             return
         dropped = []
         for t in common:
@@ -2065,6 +2073,7 @@ class LiveLabeler:
             self._marker_track[k] = t
             taken.add(t)
             new.append(k)
+        self._relabel_backoff = 1 if new or dropped else min(2 * self._relabel_backoff, 8)
         if new or dropped:
             self._rebuild_lookup()
             self._force_match = True

@@ -76,3 +76,74 @@ def test_resume_in_an_unseen_pose_labels_the_whole_body_within_half_a_second(tem
     false = (given & (got != np.arange(M))).sum() / given.sum()
     assert correct >= 0.995, correct
     assert false <= 0.005, false
+
+
+class _LateExecutor:
+    """Runs each job at once but reports it done only some frames later (``tick`` per
+    frame): calibrations after ``calibration_frames``, other jobs after 10, as a worker
+    process does in wall time while the stream goes on."""
+
+    def __init__(self, calibration_frames: int) -> None:
+        self.calibration_frames = calibration_frames
+        self.frame = 0
+        self.pending = []
+
+    def submit(self, fn, *args):
+        from concurrent.futures import Future
+
+        future = Future()
+        try:
+            outcome = (fn(*args), None)
+        except Exception as exc:  # handed to the labeler like a worker's failure
+            outcome = (None, exc)
+        delay = self.calibration_frames if fn.__name__ == "_run_calibration" else 10
+        self.pending.append((self.frame + delay, future, outcome))
+        return future
+
+    def tick(self) -> None:
+        self.frame += 1
+        due = [p for p in self.pending if p[0] <= self.frame]
+        self.pending = [p for p in self.pending if p[0] > self.frame]
+        for _, future, (result, error) in due:
+            if error is None:
+                future.set_result(result)
+            else:
+                future.set_exception(error)
+
+
+def test_calibration_installed_after_both_foot_tracks_broke(template):
+    """cmu_07_12 (the end-to-end test's stream: back and forth, 1 % occluded, seed 21) with
+    the calibration taking 134 frames to come back: by then LTOE's and LMT5's calibration
+    tracks have ended, and matching the new ones put LTOE on LMT5's point, where the loose
+    toe fits its partners, for the rest of the run (95.8 % correct, 2.1 % false).  The
+    relabeling of the recent tracks, tried also when a single marker stays missing beside a
+    single unlabeled point, moves them back."""
+    from kdlabel.replay.stream import FrameSource
+
+    plain = FrameSource.from_c3d(shared_path("cmu_07_12.c3d"))
+    p = plain.markers_mm
+    src = FrameSource(np.concatenate([p, p[-2:0:-1]]), rate_hz=plain.rate_hz, names=plain.names,
+                      occlude=0.01, seed=21)
+    frames = [fr for rep in range(4) for fr in src.frames(repeat=rep)]
+    marker_of = np.array([template.markers.index(n) if n in template.markers else -1 for n in src.names])
+    ex = _LateExecutor(134)
+    lab = LiveLabeler(template, executor=ex, defer_checks=True)
+    k = 0
+    while lab.state == "calibrating" and k < 1500:
+        lab.push(frames[k].points_mm, t_capture_ns=int(k * 1e9 / src.rate_hz))
+        lab.maintain()
+        ex.tick()
+        k += 1
+    assert lab.state != "calibrating"
+    ok = false = seen = 0
+    for j in range(k, k + 600):
+        fr = frames[j % len(frames)]
+        out = lab.push(fr.points_mm, t_capture_ns=int(j * 1e9 / src.rate_hz))
+        lab.maintain()
+        ex.tick()
+        has = np.flatnonzero(out.index >= 0)
+        got = marker_of[fr.truth[out.index[has]]]
+        ok += int((got == has).sum())
+        false += int((got != has).sum())
+        seen += int((marker_of[fr.truth] >= 0).sum())
+    assert ok >= 0.995 * seen and false <= 0.002 * seen, (ok / seen, false / seen)
