@@ -6,7 +6,7 @@ later frames, where the subject stands in poses the calibration window did
 not show (at frame 1500 both legs are bent so that their distances to the
 upper body are outside what the calibration saw, and the single-frame
 re-identification finds only the upper body).  The legs must still be
-labeled within a fraction of a second, by relabeling the recent tracks.
+labeled within a sixth of a second, by relabeling the recent tracks.
 """
 
 from __future__ import annotations
@@ -62,14 +62,16 @@ def saved(template, trial):
 
 
 @pytest.mark.parametrize("start", [1200, 1500])
-def test_resume_in_an_unseen_pose_labels_the_whole_body_within_half_a_second(template, trial, saved, start):
+def test_resume_in_an_unseen_pose_labels_the_whole_body_within_a_sixth_of_a_second(template, trial, saved, start):
     points, truth, rate = trial
     lab = LiveLabeler.from_state_dict(template, saved, background=False)
     stop = min(start + int(4 * rate), points.shape[0])
     got, vis = _push(lab, points, truth, rate, start, stop, np.random.default_rng(start))
     ok = (got == np.arange(M)) | ~vis
     full = np.flatnonzero(ok.all(axis=1))
-    assert full.size and full[0] <= int(0.5 * rate), f"first fully labeled frame: {full[:1]} of {len(got)}"
+    # Measured: from frame 13 (24 while the relabeling waited for half its window, 180-250
+    # without it).
+    assert full.size and full[0] <= int(rate / 6), f"first fully labeled frame: {full[:1]} of {len(got)}"
     after = slice(int(0.5 * rate), None)
     correct = ((got[after] == np.arange(M)) & vis[after]).sum() / vis[after].sum()
     given = got != -2
