@@ -671,26 +671,29 @@ class _Predictor:
 
     def _weights(self, visible: np.ndarray, std: np.ndarray, weight: np.ndarray) -> np.ndarray:
         """Partners used for a prediction: the three steadiest visible ones and any other
-        visible one about as steady (partners are sorted steadiest first)."""
-        cnt = np.cumsum(visible, axis=-1)
-        third = np.argmax(cnt >= 3, axis=-1)
-        s3 = np.take_along_axis(std, third[..., None], axis=-1)
+        visible one about as steady (partners are sorted steadiest first).
+
+        visible, std, weight : (..., K).  The third visible partner's std decides (any slot
+        where fewer than three are visible: those predictions are NaN anyway); one frame's
+        (M, K) by plain indexing, which costs fewer calls on the per-frame path."""
+        third = np.minimum((np.cumsum(visible, axis=-1) < 3).sum(axis=-1), visible.shape[-1] - 1)
+        if visible.ndim == 2:
+            s3 = std[np.arange(third.size), third][:, None]
+        else:
+            s3 = np.take_along_axis(std, third[..., None], axis=-1)
         use = visible & (std <= np.maximum(1.5 * s3, self.rigid_mm))
         return np.where(use, weight, 0.0)
+
+    def _apply(self, markers: np.ndarray, r: np.ndarray, cs: np.ndarray, cd: np.ndarray) -> np.ndarray:
+        """Markers' own positions under their partners' fits (R, local and observed centroids)."""
+        return cd + (r @ (self.own[markers] - cs)[:, :, None])[:, :, 0]
 
     def fit_frame(self, pos_ext: np.ndarray, markers: np.ndarray):
         """The rigid fit behind :meth:`predict`: R (M, 3, 3), the partners' local centroid
         cs (M, 3), their observed centroid cd (M, 3), the partner weights w (M, K) and the
         number of partners used n (M,)."""
         x = pos_ext[self.partners[markers]]                       # (M, K, 3)
-        visible = self.real[markers] & ~np.isnan(x[..., 0])
-        std = self.std_mm[markers]
-        # The steadiest partners (as _weights, for one frame: fewer calls): the third
-        # visible one's std (any slot where fewer than three are visible: they get NaN).
-        third = np.minimum((np.cumsum(visible, axis=1) < 3).sum(axis=1), visible.shape[1] - 1)
-        s3 = std[np.arange(markers.size), third]
-        use = visible & (std <= np.maximum(1.5 * s3, self.rigid_mm)[:, None])
-        w = np.where(use, self.weight[markers], 0.0)
+        w = self._weights(self.real[markers] & ~np.isnan(x[..., 0]), self.std_mm[markers], self.weight[markers])
         r, cs, cd, n = _kabsch(self.src[markers], x, w)
         return r, cs, cd, w, n
 
@@ -698,7 +701,7 @@ class _Predictor:
         """Predict markers (one frame) from their visible partners; (len(markers), 3), NaN if < 3."""
         markers = np.asarray(markers, dtype=np.intp)
         r, cs, cd, _, n = self.fit_frame(pos_ext, markers)
-        pred = cd + (r @ (self.own[markers] - cs)[:, :, None])[:, :, 0]
+        pred = self._apply(markers, r, cs, cd)
         pred[n < 3] = np.nan
         return pred
 
@@ -1656,7 +1659,7 @@ class LiveLabeler:
         ok = n >= 3
         slot = np.full(self._m, -1, dtype=np.intp)
         slot[missing[ok]] = np.arange(int(ok.sum()))
-        at = cd[ok] + (r[ok] @ (pred.own[missing[ok]] - cs[ok])[:, :, None])[:, :, 0]
+        at = pred._apply(missing[ok], r[ok], cs[ok], cd[ok])
         self._fits = (self.n_frames_ - 1, pred, slot, at, cd[ok], w[ok], pos_ext)
 
     def recalibrate(self) -> None:
