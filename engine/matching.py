@@ -115,6 +115,10 @@ class MatchOptions:
         root and its children; deeper segments).
     branch_gap : float
         Only alternatives scoring within this of the segment's best are tried.
+    branch_close, branch_max : float, int
+        Alternatives within *branch_close* of the best are tried too (up to
+        *branch_max* in all): when the segment cannot tell them apart, its
+        children decide.
     scale_prior_rel, scale_prior_weight : float
         Soft prior tying the root's scale to the point cloud's size.
     mirror_weight, mirror_rel, mirror_check : float
@@ -123,6 +127,11 @@ class MatchOptions:
         its mirror image; a left/right pair of limbs whose disagreement
         exceeds *mirror_check* is re-solved, each side with the other as a
         reference, and the most consistent labeling kept.
+    extra_weight, extra_abs_mm, extra_rel : float
+        Template extras (unnamed points of the template trial on a segment,
+        :attr:`~kdlabel.engine.template.SegmentModel.extras_dist_mm`): weight
+        of an extra point that no track explains, and the spread of its
+        distances (absolute, scaled, plus relative to the distance).
     use_kdtree : bool
         Generate correspondences with the local k-d tree (the paper's method).
     cache_results : int
@@ -170,6 +179,8 @@ class MatchOptions:
     branch: int = 2
     branch_trunk: int = 3
     branch_gap: float = 8.0
+    branch_close: float = 1.0
+    branch_max: int = 4
     cache_results: int = 12
     scale_step: float = 0.005
     scale_prior_rel: float = 0.3
@@ -177,6 +188,9 @@ class MatchOptions:
     mirror_weight: float = 1.0
     mirror_rel: float = 0.08
     mirror_check: float = 3.0
+    extra_weight: float = 1.0
+    extra_abs_mm: float = 8.0
+    extra_rel: float = 0.05
     use_kdtree: bool = True
 
 
@@ -376,6 +390,31 @@ class _Matcher:
         with np.errstate(invalid="ignore"):
             out = np.nanmean(_rho(z2).reshape(pred.shape[0], -1), axis=1)
         return np.where(np.isnan(out), 10.0, out)
+
+    def _extras_costs(self, sm, idx_l, trs, scale):
+        """(H,) cost of the template's extra points (:attr:`SegmentModel.extras_dist_mm`) for H hypotheses.
+
+        Each extra point should have a track, rigid with the hypothesis' and
+        none of them, at the template's distances (at the subject's scale)
+        from the hypothesis' tracks: per extra, the saturating cost of the
+        best such track, summed over extras.
+        """
+        o = self.o
+        dt = sm.extras_dist_mm[:, idx_l]                                  # (k, a)
+        use = ~np.isnan(dt).all(axis=1)
+        h = trs.shape[0]
+        if not use.any() or not scale:
+            return np.zeros(h)
+        dt = dt[use]
+        m = self.m[:, trs]                                                # (n, H, a)
+        sd = o.extra_abs_mm * scale + o.extra_rel * scale * dt            # (k, a)
+        z2 = np.minimum(((m[None] - scale * dt[:, None, None, :]) / sd[:, None, None, :]) ** 2, 25.0)
+        known = ~np.isnan(dt)[:, None, None, :]
+        c = np.where(known, _rho(np.where(known, z2, 0.0)), 0.0).sum(-1) / known.sum(-1)   # (k, n, H)
+        bad = (self.s[:, trs] > o.rigid_tol_mm).any(axis=-1)              # (n, H)
+        bad[trs.T, np.arange(h)[None, :]] = True
+        c = np.where(bad[None], _rho(25.0), c)
+        return o.extra_weight * c.min(axis=1).sum(axis=0)
 
     def _body_placement(self, midx):
         """Placement arrays of some markers in the root frame, shaped like a SegmentModel's."""
@@ -810,6 +849,8 @@ class _Matcher:
             # The similarity fit has its own scale (two bony markers always fit exactly);
             # the distances at the subject's scale (the prefilter's proxy) count too.
             total = np.array([it[0] for it in items]) + shape_c + side_c
+            if len(sm.extras_dist_mm):
+                total = total + self._extras_costs(sm, idx_l, trs, scale)
             if root and fits is not None:
                 total = total + self._body_costs(fits)
                 if self.scale0:
@@ -929,8 +970,11 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
     seg = ms.segment(seg_name)
     tm, tc, mk, scale = state
     branch = mt.o.branch_trunk if depth < 2 else mt.o.branch
-    results = mt.match_segment(seg_name, mk, tm, scale, root=(depth == 0), need=branch)
-    results = [r for r in results[:branch] if r.score <= results[0].score + mt.o.branch_gap]
+    results = mt.match_segment(seg_name, mk, tm, scale, root=(depth == 0), need=max(branch, mt.o.branch_max))
+    if results:
+        s0 = results[0].score
+        results = [r for k, r in enumerate(results[:max(branch, mt.o.branch_max)])
+                   if (k < branch and r.score <= s0 + mt.o.branch_gap) or r.score <= s0 + mt.o.branch_close]
     if depth == 0 and results and np.isfinite(results[0].shape_residual):
         # How well the root fits says whether the template is this subject (a static trial of
         # the same person) or somebody else: shapes are then trusted accordingly.

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._util import quiet_nan
+from ._util import nanmedian, quiet_nan
 
 from .markersets import MarkerSet, marker_set_from_dict, mirror_name
 from .rigid import apply_transform, fit_transform, procrustes_mean
@@ -79,6 +79,11 @@ class SegmentModel:
     side_std_mm: np.ndarray = None
     reach_mean_mm: np.ndarray = None
     reach_std_mm: np.ndarray = None
+    extras_dist_mm: np.ndarray = None
+
+    def __post_init__(self):
+        if self.extras_dist_mm is None:
+            object.__setattr__(self, "extras_dist_mm", np.zeros((0, len(self.markers))))
 
     @property
     def present(self) -> np.ndarray:
@@ -154,7 +159,8 @@ class Template:
                  "place_std_mm": arr(s.place_std_mm), "rigidity_mm": float(s.rigidity_mm),
                  "axis": arr(s.axis)[0], "side_mean_mm": arr(s.side_mean_mm)[0],
                  "side_std_mm": arr(s.side_std_mm)[0], "reach_mean_mm": arr(s.reach_mean_mm)[0],
-                 "reach_std_mm": arr(s.reach_std_mm)[0]}
+                 "reach_std_mm": arr(s.reach_std_mm)[0],
+                 **({"extras_dist_mm": arr(s.extras_dist_mm)} if len(s.extras_dist_mm) else {})}
                 for s in self.segments.values()
             ],
             "info": self.info,
@@ -199,7 +205,8 @@ class Template:
                     context=s["context"], place_mean_mm=arr("place_mean_mm", (m, 3), s),
                     place_std_mm=arr("place_std_mm", (m, 3), s), rigidity_mm=float(s["rigidity_mm"]),
                     axis=vec("axis", 3), side_mean_mm=vec("side_mean_mm", m), side_std_mm=vec("side_std_mm", m),
-                    reach_mean_mm=vec("reach_mean_mm", m), reach_std_mm=vec("reach_std_mm", m))
+                    reach_mean_mm=vec("reach_mean_mm", m), reach_std_mm=vec("reach_std_mm", m),
+                    extras_dist_mm=_extras_from(s, seg.name, m, source))
                 if segs[seg.name].markers != seg.markers:
                     raise TemplateError(f"{source}: segment {seg.name!r} lists markers "
                                         f"{list(segs[seg.name].markers)}, marker set says {list(seg.markers)}")
@@ -213,6 +220,20 @@ class Template:
             raise
         except (KeyError, TypeError, ValueError) as exc:
             raise TemplateError(f"{source}: malformed template ({type(exc).__name__}: {exc})") from None
+
+
+def _extras_from(seg_dict, seg_name, m, source):
+    """A segment's optional ``extras_dist_mm`` (k, m) from its JSON record (numbers or null)."""
+    rows = seg_dict.get("extras_dist_mm", [])
+    bad = (not isinstance(rows, list)
+           or any(not isinstance(r, list) or len(r) != m
+                  or any(v is not None and not isinstance(v, (int, float)) for v in r) for r in rows))
+    if bad:
+        raise TemplateError(f"{source}: segment {seg_name!r} 'extras_dist_mm' must be a list of rows of {m} "
+                            f"numbers (or null), one per marker of the segment")
+    if not rows:
+        return np.zeros((0, m))
+    return np.array([[np.nan if v is None else v for v in r] for r in rows], dtype=float)
 
 
 def _vec3(values, key, source):
@@ -350,7 +371,9 @@ def side_coordinates(r, t, parent_centre_mm, axis, points_mm) -> np.ndarray:
 @quiet_nan
 def build_template(points_mm: np.ndarray, *, marker_set: MarkerSet, source: str = "",
                    min_frames: int = 10, placement_floor_mm: float = 5.0,
-                   max_frames: int = 2000) -> Template:
+                   max_frames: int = 2000, extra_points_mm: np.ndarray | None = None,
+                   extra_reach_mm: float = 150.0, extra_tie_mm: float = 25.0,
+                   extra_rigid_mm: float = 10.0, extra_min_seen: float = 0.5) -> Template:
     """Estimate a template from a labeled trial.
 
     Parameters
@@ -368,6 +391,15 @@ def build_template(points_mm: np.ndarray, *, marker_set: MarkerSet, source: str 
         Lower bound on placement spreads.
     max_frames : int
         Frames used at most (evenly spaced).
+    extra_points_mm : ndarray of shape (n_frames, n_extra, 3), optional
+        The trial's other points that are markers but none of the marker
+        set's (unlabeled extra markers; not model outputs), NaN = missing.
+        Each is attached to the segments nearest it (within *extra_reach_mm*
+        of one of their markers, and within *extra_tie_mm* of the nearest
+        segment's distance) whose markers keep their distances to it (std at
+        most *extra_rigid_mm*; a static trial cannot tell, and attaches by
+        distance alone) and with whose markers it is seen in at least
+        *extra_min_seen* of the frames: see :attr:`SegmentModel.extras_dist_mm`.
 
     Returns
     -------
@@ -384,8 +416,15 @@ def build_template(points_mm: np.ndarray, *, marker_set: MarkerSet, source: str 
     if p.ndim != 3 or p.shape[1:] != (n, 3):
         raise TemplateError(f"points_mm: expected shape (n_frames, {n}, 3) for marker set "
                             f"{marker_set.name!r}, got {p.shape}")
+    ex = None
+    if extra_points_mm is not None:
+        ex = np.asarray(extra_points_mm, dtype=float)
+        if ex.ndim != 3 or ex.shape[0] != p.shape[0] or ex.shape[2] != 3:
+            raise TemplateError(f"extra_points_mm: expected shape ({p.shape[0]}, n_extra, 3), got {ex.shape}")
     if p.shape[0] > max_frames:
-        p = p[np.unique(np.linspace(0, p.shape[0] - 1, max_frames).round().astype(int))]
+        keep = np.unique(np.linspace(0, p.shape[0] - 1, max_frames).round().astype(int))
+        p = p[keep]
+        ex = ex[keep] if ex is not None else None
     seen = ~np.isnan(p[..., 0])
     if seen.sum() == 0:
         raise TemplateError(f"{source or 'trial'}: no sample of any {marker_set.name} marker")
@@ -437,6 +476,8 @@ def build_template(points_mm: np.ndarray, *, marker_set: MarkerSet, source: str 
     up_root = np.einsum("fji,j->fi", rr[okr], up_world).mean(0)
     up_root = up_root / max(np.linalg.norm(up_root), 1e-9)
 
+    extras = _attach_extras(p, ex, marker_set, reach_mm=extra_reach_mm, tie_mm=extra_tie_mm,
+                            rigid_mm=extra_rigid_mm, min_seen=extra_min_seen, min_frames=min_frames)
     segments = {}
     for seg in marker_set.segments:
         idx = list(marker_set.segment_indices(seg.name))
@@ -475,7 +516,7 @@ def build_template(points_mm: np.ndarray, *, marker_set: MarkerSet, source: str 
                                           context=ctx, place_mean_mm=pm, place_std_mm=ps,
                                           rigidity_mm=rigidity[seg.name], axis=axis,
                                           side_mean_mm=side_m, side_std_mm=side_s,
-                                          reach_mean_mm=rm, reach_std_mm=rs)
+                                          reach_mean_mm=rm, reach_std_mm=rs, extras_dist_mm=extras[seg.name])
 
     d = np.linalg.norm(p[:, :, None] - p[:, None], axis=-1)
     with np.errstate(invalid="ignore"):
@@ -485,6 +526,38 @@ def build_template(points_mm: np.ndarray, *, marker_set: MarkerSet, source: str 
     return Template(marker_set=marker_set, segments=segments, body_mean_mm=body_mean, body_std_mm=body_std,
                     dist_mean_mm=dmean, dist_std_mm=dstd, size_mm=size, source=source,
                     n_frames=int(p.shape[0]), up_root=up_root)
+
+
+def _attach_extras(p, ex, marker_set, *, reach_mm, tie_mm, rigid_mm, min_seen, min_frames, dup_mm=10.0):
+    """Per segment, the (k, m) mean distances from the extra points on it to its markers."""
+    out = {seg.name: np.zeros((0, len(seg.markers))) for seg in marker_set.segments}
+    if ex is None or ex.shape[1] == 0:
+        return out
+    d = np.linalg.norm(ex[:, :, None] - p[:, None], axis=-1)              # (f, n_extra, n_markers)
+    with np.errstate(invalid="ignore"):
+        dmean = np.nanmean(d, axis=0)
+        dstd = np.nanstd(d, axis=0)
+    count = (~np.isnan(d)).sum(axis=0)
+    dmed = nanmedian(d, axis=0)
+    seg_d = np.full((ex.shape[1], len(marker_set.segments)), np.inf)
+    for a, seg in enumerate(marker_set.segments):
+        sub = dmed[:, list(marker_set.segment_indices(seg.name))]
+        seg_d[:, a] = np.where(np.isnan(sub), np.inf, sub).min(axis=1)
+    best = seg_d.min(axis=1)
+    # A point on top of a marker is that marker seen twice, not an extra one.
+    best = np.where(best < dup_mm, np.inf, best)
+    for a, seg in enumerate(marker_set.segments):
+        idx = list(marker_set.segment_indices(seg.name))
+        seen_seg = (~np.isnan(p[:, idx, 0])).sum(axis=1) >= min(2, len(idx))
+        need = max(min_frames, min_seen * seen_seg.sum())
+        near = ((seg_d[:, a] <= reach_mm) & (seg_d[:, a] <= best + tie_mm) & np.isfinite(best))
+        known = count[:, idx] >= need
+        # Rigid with every marker of the segment it is seen with (a static trial cannot
+        # tell, and attaches by distance alone).
+        rigid = np.where(known, dstd[:, idx] <= rigid_mm, True).all(axis=1)
+        ok = near & rigid & (known.sum(axis=1) >= min(2, len(idx)))
+        out[seg.name] = np.where(known[ok], dmean[ok][:, idx], np.nan)
+    return out
 
 
 def find_swapped_labels(template: Template, *, reference: Template | None = None,

@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from kdlabel.engine.labeler import METHODS, LabelingError, LabelResult, label_trial
+from kdlabel.engine.fragments import computed_tracks
+from kdlabel.engine.labeler import METHODS, LabelingError, LabelOptions, LabelResult, label_trial
 from kdlabel.engine.builtin import builtin_template
 from kdlabel.engine.markersets import BUILTIN_MARKER_SETS, MarkerSet
 from kdlabel.engine.template import Template, TemplateError, build_template, find_swapped_labels
@@ -179,6 +180,31 @@ def _merged(points: np.ndarray, cols: list[int]) -> np.ndarray:
     return _merge_columns(points, order)
 
 
+def _extra_points(trial: C3DTrial, cols: dict[str, list[int]], points: np.ndarray) -> np.ndarray | None:
+    """(n_frames, k, 3) mm: the trial's points that are neither the model's markers nor model outputs.
+
+    Unlabeled extra markers (a medial knee marker, a foot model's set) are
+    kept for the template (:attr:`~kdlabel.engine.template.SegmentModel.extras_mm`);
+    points the file does not declare as model outputs but that are computed
+    (exactly rigid with markers: joint centres, segment axes) are left out,
+    as the labeler leaves them out of its input.
+    """
+    taken = {j for js in cols.values() for j in js}
+    cand = [j for j in range(len(trial.names)) if j not in taken and not trial.is_model_output[j]]
+    if not cand:
+        return None
+    std_mm = LabelOptions().computed_std_mm
+    if std_mm:
+        both = np.concatenate([points, trial.points_mm[:, cand]], axis=1)
+        computed = computed_tracks(both, std_mm=std_mm, max_samples=300, min_count=25)[points.shape[1]:]
+    else:
+        computed = np.zeros(len(cand), dtype=bool)
+    keep = [j for j, c in zip(cand, computed) if not c]
+    logger.debug("%s: %d extra points for the template (%d computed left out)", trial.path, len(keep),
+                 len(cand) - len(keep))
+    return trial.points_mm[:, keep] if keep else None
+
+
 def build_model(
     trial_path: str | os.PathLike,
     *,
@@ -244,8 +270,10 @@ def build_model(
     if missing:
         logger.info("%s: no point for %d %s markers: %s", trial_str, len(missing), ms.name,
                        ", ".join(missing))
+    extra = _extra_points(trial, cols, points)
     try:
-        template = build_template(points, marker_set=ms, source=os.path.basename(trial_str))
+        template = build_template(points, marker_set=ms, source=os.path.basename(trial_str),
+                                  extra_points_mm=extra)
         swapped = []
         if fix_swaps and ms.name in BUILTIN_MARKER_SETS:
             # Labeled trials carry labeling mistakes; a left/right-inconsistent pair is fixed
@@ -257,7 +285,8 @@ def build_model(
                 logger.warning("%s: %s and %s look swapped (their left/right mirror and anatomy disagree); "
                                "swapping them in the model", trial_str, a, b)
             if swapped:
-                template = build_template(points, marker_set=ms, source=os.path.basename(trial_str))
+                template = build_template(points, marker_set=ms, source=os.path.basename(trial_str),
+                                          extra_points_mm=extra)
     except TemplateError as exc:
         raise OfflineError(f"{trial_str}: cannot build a {ms.name} model ({_one_line(exc)})") from exc
     save_model(template, out_str)

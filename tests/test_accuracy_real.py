@@ -50,9 +50,11 @@ def _xfail(reason):
 _BELT_BUILTIN = _xfail("measured 97.0 % correct, 5.8 % false: LWRB taken by the wrist centre and hand "
                        "points (not exactly rigid in this export) and the template's RFRM, which this "
                        "trial lacks, by the hand origin, with the generic template")
-_PYCGM_STATIC = _xfail("measured 82.1 % correct, 17.5 % false: the trial's 42 extra leg markers (medial "
-                       "knee/ankle, second foot set) replace lateral ones in 2-3 marker leg segments")
-_PYCGM_BUILTIN = _xfail("measured 35.9 % correct, 53.8 % false: the root and trunk are matched to the wrong "
+_PYCGM_STATIC = _xfail("measured 92.3 % correct, 6.7 % false: LTHI on a thigh-cluster marker rigid with it "
+                       "61 mm away; LHEE on an unlabeled point that keeps the static's heel distances (the "
+                       "file's own LHEE wanders 65-112 mm from LANK, 98 in the static), RHEE on a second "
+                       "point 3-15 mm from it that jumps away at times")
+_PYCGM_BUILTIN = _xfail("measured 35.9 % correct, 53.4 % false: the root and trunk are matched to the wrong "
                         "points among 42 extra markers")
 
 
@@ -95,6 +97,20 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
     msg = f"{trial_name} with template {template_source}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.correct >= CORRECT_MIN, msg
     assert sc.false <= FALSE_MAX, msg
+
+
+def test_pycgm_extra_leg_markers_take_no_label():
+    """pycgm_test_movement has 42 extra markers (medial knee and ankle, thigh and shank clusters, a
+    foot model) that its static trial has too, unlabeled. The static's template records them as
+    extras of their segments, and the matching prefers the labeling that leaves a point where each
+    one should be: the knee, shank, ankle and toe markers of both legs keep their labels (before,
+    LKNE, LANK, RKNE, RTIB and RANK were on extra markers in every frame). The whole case stays a
+    strict xfail above."""
+    sc, _ = run_case("pig", "pycgm_test_static.c3d", "pycgm_test_movement.c3d")
+    legs = [f"{s}{m}" for s in "LR" for m in ("KNE", "TIB", "ANK", "TOE")]
+    wrong = {m: (sc.per_marker_false.get(m, 0), sc.per_marker_missed.get(m, 0)) for m in legs
+             if sc.per_marker_false.get(m, 0) or sc.per_marker_missed.get(m, 0) > 2}
+    assert not wrong, f"(false, missed) frames per leg marker: {wrong}; {sc}"
 
 
 def _custom_model(toml_name, static_name):

@@ -472,3 +472,58 @@ def test_batched_procrustes_means_equal_one_set_at_a_time():
         sub = q[:, st]
         both = ~np.isnan(sub[:, 0, 0]) & ((~np.isnan(sub[:, 1:, 0])).sum(1) >= 3)
         np.testing.assert_allclose(g, procrustes_mean(sub[both]), atol=1e-8)
+
+
+# --------------------------------------------------------------------------
+# extra points of the template trial (markers the marker set does not name)
+
+@pytest.fixture(scope="module")
+def extras_case(rom_trial):
+    """A range-of-motion trial with four extra points: one rigid on the left shank (beside the
+    knee, off the shank's plane), one sliding to and fro beside the knee (not rigid), one on top of LANK (a
+    duplicate) and one 2 m away."""
+    _, clean = rom_trial
+    p = clean.points_mm
+    kne, shn, ank = (p[:, CMU.index(m)] for m in ("LKNE", "LSHN", "LANK"))
+    n = np.cross(shn - kne, ank - kne)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    on_shank = 0.8 * kne + 0.2 * ank + 60.0 * n
+    t = np.arange(p.shape[0]) / 30.0
+    sliding = kne + np.stack([80.0 + 60.0 * np.sin(2 * t), np.zeros_like(t), np.zeros_like(t)], axis=1)
+    duplicate = ank + 1.0
+    far = np.nanmean(p, axis=1) + 2000.0
+    extra = np.stack([on_shank, sliding, duplicate, far], axis=1)
+    return p, extra, on_shank
+
+
+def test_extras_attached_to_their_segment_only(extras_case):
+    p, extra, on_shank = extras_case
+    tp = build_template(p, marker_set=CMU, extra_points_mm=extra)
+    got = {name: s.extras_dist_mm for name, s in tp.segments.items() if len(s.extras_dist_mm)}
+    # The knee bends in this trial: the point is rigid with the shank, not with the thigh.
+    assert list(got) == ["L_shank"]
+    shank = CMU.segment("L_shank").markers
+    expected = [np.linalg.norm(on_shank - p[:, CMU.index(m)], axis=1).mean() for m in shank]
+    np.testing.assert_allclose(got["L_shank"], [expected], atol=0.5)
+    # Without extras, nothing changes and every segment has none.
+    plain = build_template(p, marker_set=CMU)
+    assert all(s.extras_dist_mm.shape == (0, len(s.markers)) for s in plain.segments.values())
+    np.testing.assert_allclose(plain.segments["L_shank"].shape_mm, tp.segments["L_shank"].shape_mm)
+
+
+def test_extras_round_trip_and_validation(extras_case):
+    p, extra, _ = extras_case
+    tp = build_template(p, marker_set=CMU, extra_points_mm=extra)
+    d = json.loads(json.dumps(tp.to_dict()))
+    back = Template.from_dict(d)
+    np.testing.assert_allclose(back.segments["L_shank"].extras_dist_mm, tp.segments["L_shank"].extras_dist_mm,
+                               atol=1e-3)
+    assert "extras_dist_mm" not in d["segments"][0]          # only written where there are some
+    k = [s["name"] for s in d["segments"]].index("L_shank")
+    for bad in ([[1.0, 2.0]], [["a", 1.0, 2.0]], "far"):
+        d2 = copy.deepcopy(d)
+        d2["segments"][k]["extras_dist_mm"] = bad
+        with pytest.raises(TemplateError, match="segment 'L_shank' 'extras_dist_mm' must be a list of rows of 3"):
+            Template.from_dict(d2, source="model.json")
+    with pytest.raises(TemplateError, match=r"extra_points_mm: expected shape \(150, n_extra, 3\)"):
+        build_template(p, marker_set=CMU, extra_points_mm=extra[:-1])
