@@ -383,10 +383,12 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         with np.errstate(invalid="ignore"):
             mu = np.nanmean(dd, axis=0)
         # Only candidates with a near-equal mean distance can match: sort and compare neighbours.
+        # Near, not equal: the means are over each candidate's own frames (fragments), and
+        # some exports scale a frame's axes from frame to frame (by a few mm).
         order = np.argsort(mu)
         groups, cur = [], [order[0]]
         for a, b in zip(order[:-1], order[1:]):
-            if mu[b] - mu[a] < 0.5 and mu[b] > 20.0:
+            if mu[b] - mu[a] < 3.0 and mu[b] > 20.0:
                 cur.append(b)
             else:
                 if len(cur) >= 3:
@@ -395,22 +397,28 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         if len(cur) >= 3:
             groups.append(cur)
         for g in groups:
-            if len(g) > 12:
+            if len(g) > 60:
                 continue
             sub = dd[:, g]
             with np.errstate(invalid="ignore"):
                 diff = sub[:, :, None] - sub[:, None, :]
-                same = (np.nanstd(diff, axis=0) < strict_mm) & (np.abs(np.nanmean(diff, axis=0)) < 0.5)
+                same = (np.nanstd(diff, axis=0) < strict_mm) & (np.abs(np.nanmean(diff, axis=0)) < 0.1)
             np.fill_diagonal(same, True)
             members = np.flatnonzero(same.sum(1) >= 3)
             if members.size >= 3:
                 ends = cand[np.array(g)[members]]
                 flagged[ends] = True
                 # Ends of orthonormal axes (pairwise sqrt(2) times as far apart as from the
-                # common point, exactly): the common point is the computed frame's origin.
-                radius = float(np.nanmedian(mu[np.array(g)[members]]))
-                pair = mean[np.ix_(ends, ends)]
-                square = exact[np.ix_(ends, ends)] & (np.abs(pair - np.sqrt(2.0) * radius) < 0.5)
+                # common point, in every frame): the common point is the computed frame's
+                # origin. Some exports scale a frame's axes from frame to frame, so the test
+                # is per frame, not on mean distances.
+                qe = q[ro][:, ends]
+                radius = np.nanmean(sub[:, members], axis=1)                        # (f,)
+                pair = np.linalg.norm(qe[:, :, None] - qe[:, None], axis=-1)         # (f, k, k)
+                with np.errstate(invalid="ignore"):
+                    dev = np.nanmax(np.abs(pair - np.sqrt(2.0) * radius[:, None, None]), axis=0)
+                square = np.where(np.isnan(dev), False, dev < 0.5)
+                np.fill_diagonal(square, False)
                 if square.sum() >= 2:
                     flagged[o] = True
     # Lone exact pairs: a marker and a point computed at a fixed offset from it. Such points

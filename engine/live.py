@@ -553,7 +553,7 @@ class _Predictor:
             if seen[k] < min_frames:
                 from_template(k)
                 continue
-            first = [int(j) for j in model.partners[k] if np.isfinite(sd[k, j])] if k < model.n_markers else []
+            first = [int(j) for j in model.primary_partners(k) if np.isfinite(sd[k, j])] if k < model.n_markers else []
             order = [int(j) for j in np.argsort(sd[k]) if np.isfinite(sd[k, j]) and sd[k, j] <= max_std_mm
                      and int(j) not in first]
             cand = (first + order)[:max_partners]

@@ -118,6 +118,27 @@ def _select_partners_all(cands, ev, n_partners):
 
 
 @quiet_nan
+def _spare_positions(q, partner_shape, partners, spares, *, min_frames, max_spread_mm):
+    """Spares' mean positions in the frame of a partner shape, and the spares kept.
+
+    q : (f, n, 3); partner_shape : (n_p, 3) the partners' local positions.
+    A spare is kept when seen in *min_frames* frames with three or more
+    partners, spreading at most *max_spread_mm* (rms) about its mean.
+    Returns (kept spares (s,) int, their local positions (s, 3)).
+    """
+    if not spares:
+        return np.zeros(0, dtype=int), np.zeros((0, 3))
+    x = q[:, partners]
+    r, t, _, _ = fit_transform(np.broadcast_to(partner_shape, x.shape), x, compute_rms=False)
+    loc = np.einsum("fji,fkj->fki", r, q[:, spares] - t[:, None, :])          # (f, s, 3)
+    seen = ~np.isnan(loc[..., 0])
+    mean = np.nanmean(loc, axis=0)
+    spread = np.sqrt(np.nanmean(((loc - mean) ** 2).sum(-1), axis=0))
+    ok = (seen.sum(0) >= min_frames) & (spread <= max_spread_mm)
+    return np.asarray(spares, dtype=int)[ok], mean[ok]
+
+
+@quiet_nan
 def _procrustes_means(q, sets, *, n_iter: int = 3):
     """``procrustes_mean`` of ``q[:, set]`` over the frames where the set's first point
     and at least three of the others are visible, for every set at once.
@@ -158,23 +179,38 @@ class SubjectModel:
     ----------
     n_markers : int
     partners : list of ndarray of int
-        For marker k, the partner marker indices (up to ``n_partners``).
+        For marker k, the partner marker indices (up to ``n_partners``),
+        then its spares.
     local_mm : list of ndarray of shape (1 + n_k, 3)
         Row 0: marker k; rows 1..: its partners, in a common rigid frame.
     err_mm : ndarray of shape (n_markers,)
         Typical (median) prediction error on the data the model was fit on;
         NaN for markers the model cannot predict.
+    weights : list of ndarray of float
+        Fit weight of each of marker k's partners: 1 for partners, less for
+        spares, which only count where fewer than three partners proper
+        are seen (see :meth:`fit`).
     """
 
     n_markers: int
     partners: list
     local_mm: list
     err_mm: np.ndarray
+    weights: list = None
+
+    def __post_init__(self):
+        if self.weights is None:
+            self.weights = [np.ones(len(pk)) for pk in self.partners]
+
+    def primary_partners(self, k: int) -> np.ndarray:
+        """Marker k's partners proper (its spares left out)."""
+        return np.asarray(self.partners[k])[np.asarray(self.weights[k]) >= 1.0]
 
     @classmethod
     @quiet_nan
     def fit(cls, points_mm: np.ndarray, *, n_partners: int = 5, max_frames: int = 400, min_frames: int = 5,
-            n_candidates: int = 8, fallback=None) -> "SubjectModel":
+            n_candidates: int = 8, fallback=None, n_spares: int = 3, spare_weight: float = 0.05,
+            spare_spread_mm: float = 20.0) -> "SubjectModel":
         """Fit predictors from labeled trajectories.
 
         Parameters
@@ -196,6 +232,13 @@ class SubjectModel:
             ``fallback(k, partner_candidates) -> (partners, local_mm)`` for
             markers with too little data of their own (e.g. from the
             template); None leaves them unpredictable.
+        n_spares, spare_weight, spare_spread_mm : int, float, float
+            Up to *n_spares* further candidates (lowest distance std first)
+            whose position in the partners' frame spreads at most
+            *spare_spread_mm*: where fewer than three of the partners are
+            seen, they stand in at weight *spare_weight* (two neighbours
+            that are each other's partners, an ankle and a toe, can then be
+            found while both are unlabeled); otherwise they take no part.
         """
         p = np.asarray(points_mm, dtype=float)
         if p.ndim != 3 or p.shape[-1] != 3:
@@ -221,6 +264,7 @@ class SubjectModel:
                                       ev, n_partners)
         with_sets = [k for k in range(n) if picked.get(k) is not None]
         shapes = dict(zip(with_sets, _procrustes_means(q, [np.concatenate([[k], picked[k]]) for k in with_sets])))
+        weights = []
         for k in range(n):
             good = goods[k]
             chosen = picked.get(k)
@@ -230,19 +274,28 @@ class SubjectModel:
                     if fb is not None:
                         partners.append(np.asarray(fb[0], dtype=int))
                         local.append(np.asarray(fb[1], dtype=float))
+                        weights.append(np.ones(len(fb[0])))
                         continue
                 partners.append(np.zeros(0, dtype=int))
                 local.append(np.zeros((0, 3)))
+                weights.append(np.zeros(0))
                 continue
             shape = shapes[k]
             keep = ~np.isnan(shape[:, 0])
             if not keep[0] or keep[1:].sum() < 3:
                 partners.append(np.zeros(0, dtype=int))
                 local.append(np.zeros((0, 3)))
+                weights.append(np.zeros(0))
                 continue
-            partners.append(chosen[keep[1:]])
-            local.append(shape[keep])
-        model = cls(n_markers=n, partners=partners, local_mm=local, err_mm=np.full(n, np.nan))
+            pk = chosen[keep[1:]]
+            spares = [int(j) for j in good[:n_candidates] if j != k and j not in pk][:n_spares]
+            sp, sp_local = _spare_positions(q, shape[keep][1:], pk, spares, min_frames=min_frames,
+                                            max_spread_mm=spare_spread_mm)
+            partners.append(np.concatenate([pk, sp]).astype(int))
+            local.append(np.vstack([shape[keep], sp_local]))
+            weights.append(np.concatenate([np.ones(len(pk)), np.full(len(sp), spare_weight)]))
+        model = cls(n_markers=n, partners=partners, local_mm=local, err_mm=np.full(n, np.nan),
+                    weights=weights)
         pred = model.predict(q)
         err = np.linalg.norm(pred - q, axis=-1)
         with np.errstate(invalid="ignore"):
@@ -284,8 +337,17 @@ class SubjectModel:
         for n_p, members in groups.items():
             idx = np.array([self.partners[k] for k in members])              # (G, n_p)
             local = np.stack([self.local_mm[k] for k in members])             # (G, 1 + n_p, 3)
+            w = np.stack([self.weights[k] for k in members])                  # (G, n_p)
             x = p[:, idx]                                                      # (f, G, n_p, 3)
-            r, t, s, _ = fit_transform(np.broadcast_to(local[:, 1:], x.shape), x, compute_rms=False)
+            if (w == 1.0).all():
+                wf = None
+            else:
+                # Spares only stand in where fewer than three partners proper are seen.
+                prim = w >= 1.0
+                n_prim = (prim & ~np.isnan(x[..., 0])).sum(-1)                 # (f, G)
+                wf = np.where(prim, 1.0, np.where(n_prim[..., None] >= 3, 0.0, w))
+            r, t, s, _ = fit_transform(np.broadcast_to(local[:, 1:], x.shape), x, compute_rms=False,
+                                       weights=wf)
             pred = np.einsum("fgij,gj->fgi", r, local[:, 0]) + t
             out[:, members] = pred
         return out[0] if single else out
@@ -294,7 +356,8 @@ class SubjectModel:
         return {"n_markers": self.n_markers,
                 "partners": [pk.tolist() for pk in self.partners],
                 "local_mm": [np.round(loc, 4).tolist() for loc in self.local_mm],
-                "err_mm": [None if not np.isfinite(e) else float(e) for e in self.err_mm]}
+                "err_mm": [None if not np.isfinite(e) else float(e) for e in self.err_mm],
+                "weights": [np.asarray(w, dtype=float).tolist() for w in self.weights]}
 
     @classmethod
     def from_dict(cls, data: dict) -> "SubjectModel":
@@ -309,4 +372,11 @@ class SubjectModel:
         err = np.array([np.nan if e is None else e for e in data["err_mm"]], dtype=float)
         if err.shape != (n,):
             raise ValueError(f"subject model: expected {n} prediction errors, got {err.size}")
-        return cls(n_markers=n, partners=partners, local_mm=local, err_mm=err)
+        weights = data.get("weights")
+        if weights is None:
+            weights = [np.ones(len(pk)) for pk in partners]
+        else:
+            weights = [np.asarray(w, dtype=float).reshape(-1) for w in weights]
+            if len(weights) != n or any(w.shape != (len(pk),) or (w < 0).any() for w, pk in zip(weights, partners)):
+                raise ValueError("subject model: 'weights' must give one non-negative weight per partner")
+        return cls(n_markers=n, partners=partners, local_mm=local, err_mm=err, weights=weights)

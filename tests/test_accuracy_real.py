@@ -47,15 +47,17 @@ def _xfail(reason):
     return pytest.mark.xfail(strict=True, reason=reason)
 
 
-_BELT_BUILTIN = _xfail("measured 97.0 % correct, 5.8 % false: LWRB taken by the wrist centre and hand "
-                       "points (not exactly rigid in this export) and the template's RFRM, which this "
-                       "trial lacks, by the hand origin, with the generic template")
+_BELT_BUILTIN = _xfail("measured 97.2 % correct, 0.0 % false: LFIN is never labeled with the generic "
+                       "template (its hand shape and side cue fit this subject's finger marker worse than "
+                       "leaving it out costs, and a computed centre of mass moving with the hand within "
+                       "25 mm blocks labeling it by elimination)")
 _PYCGM_STATIC = _xfail("measured 92.3 % correct, 6.7 % false: LTHI on a thigh-cluster marker rigid with it "
                        "61 mm away; LHEE on an unlabeled point that keeps the static's heel distances (the "
                        "file's own LHEE wanders 65-112 mm from LANK, 98 in the static), RHEE on a second "
                        "point 3-15 mm from it that jumps away at times")
-_PYCGM_BUILTIN = _xfail("measured 35.9 % correct, 53.4 % false: the root and trunk are matched to the wrong "
-                        "points among 42 extra markers")
+_PYCGM_BUILTIN = _xfail("measured 15.4 % correct, 68.7 % false: the pelvis is right, the thorax is matched "
+                        "to the wrong points among 42 extra markers (the search's hypothesis cap is reached "
+                        "before the right combination), and the limbs follow it")
 
 
 CASES = [

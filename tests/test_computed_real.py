@@ -46,8 +46,9 @@ def test_no_marker_is_taken_for_a_model_point_in_fragments(belt, seed):
     assert not wrong, f"markers flagged as computed: {wrong}"
     # The computed partners of single markers, and the segment origins, are found (all but
     # fragments too short to tell: under a quarter of a second).
-    # TRXO, LCLP and RCLP coincide (one point, whichever column kept it).
-    for group in (["LFEO"], ["RFEO"], ["PELO"], ["TRXO", "LCLP", "RCLP"]):
+    # TRXO, LCLP and RCLP coincide (one point, whichever column kept it). The hand origins'
+    # axes are scaled from frame to frame in this export (130 +- 2 mm).
+    for group in (["LFEO"], ["RFEO"], ["PELO"], ["TRXO", "LCLP", "RCLP"], ["LHNO"], ["RHNO"]):
         cols = np.flatnonzero(np.isin(names[src], group))
         left = int(seen[:, cols[~flagged[cols]]].sum())
         assert left <= 0.05 * seen[:, cols].sum(), f"{group}: {left} samples not flagged"

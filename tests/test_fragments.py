@@ -286,6 +286,32 @@ def test_computed_tracks_real_markers_not_flagged(computed_scene):
     assert not computed_tracks(np.concatenate([pts[:, :41], plate], axis=1)).any()
 
 
+def test_computed_frame_origin_with_axes_scaled_per_frame(computed_scene):
+    """A computed segment frame: an origin and three orthonormal axis ends around it. Some
+    exports scale the axes from frame to frame (130 +- 2 mm): origin and ends are all flagged."""
+    pts, knee = computed_scene
+    body = pts[:, :41]
+    n = body.shape[0]
+    time = np.arange(n) / 30.0
+    # Near the knee, but not at a fixed offset from it (that alone would flag it).
+    origin = body[:, knee] + np.stack([0 * time, 5.0 * np.sin(time), 80.0 + 0 * time], -1)
+    length = 130.0 + 2.0 * np.sin(3.0 * time)
+    a = 0.5 * np.sin(time)
+    rot = np.stack([np.stack([np.cos(a), -np.sin(a), 0 * a], -1), np.stack([np.sin(a), np.cos(a), 0 * a], -1),
+                    np.stack([0 * a, 0 * a, 1 + 0 * a], -1)], axis=1)              # (n, 3, 3) about z
+    ends = origin[:, None] + length[:, None, None] * np.swapaxes(rot, 1, 2)        # rows: rotated axes
+    q = np.concatenate([body, origin[:, None], ends], axis=1)
+    np.testing.assert_array_equal(np.flatnonzero(computed_tracks(q)), [41, 42, 43, 44])
+    # Three points at equal distances that are not orthonormal axes (on a narrow cone about
+    # the vertical, 120 degrees apart) are flagged, but leave the common point alone.
+    phi = np.deg2rad([0.0, 120.0, 240.0])
+    theta = np.deg2rad(30.0)
+    cone = np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.full(3, np.cos(theta))], -1)
+    tips = origin[:, None] + length[:, None, None] * cone[None]
+    got = computed_tracks(np.concatenate([body, origin[:, None], tips], axis=1))
+    np.testing.assert_array_equal(np.flatnonzero(got), [42, 43, 44])
+
+
 def test_computed_tracks_group_with_gaps_and_sizes(computed_scene):
     pts, _ = computed_scene
     q = pts[:, :47].copy()

@@ -336,10 +336,13 @@ def test_subject_model_static_predicts_every_marker(static_model):
     err = _median_error(model, tr.points_mm)
     assert err.max() < 5.0, dict(zip(tr.labels, np.round(err, 1)))
     np.testing.assert_allclose(model.err_mm, err, rtol=1e-9)
-    for k, (pk, loc) in enumerate(zip(model.partners, model.local_mm)):
-        assert 3 <= len(pk) <= 5
+    for k, (pk, loc, w) in enumerate(zip(model.partners, model.local_mm, model.weights)):
+        assert 3 <= len(model.primary_partners(k)) <= 5
         assert k not in pk and len(set(pk.tolist())) == len(pk)
-        assert loc.shape == (len(pk) + 1, 3)
+        assert loc.shape == (len(pk) + 1, 3) and w.shape == (len(pk),)
+        # partners first (weight 1), then at most 3 spares
+        n_p = len(model.primary_partners(k))
+        assert (w[:n_p] == 1.0).all() and (w[n_p:] < 1.0).all() and len(pk) - n_p <= 3
 
 
 def test_subject_model_rom_rigid_markers(rom_model):
@@ -378,10 +381,34 @@ def test_subject_model_predict_ignores_own_position_and_subsets(static_model):
     only = model.predict(tr.points_mm[:3], markers=[k])
     assert np.isnan(np.delete(only, k, axis=1)).all()
     np.testing.assert_allclose(only[1, k], model.predict(tr.points_mm[1])[k])
-    # with its partners hidden a marker cannot be predicted
+    # with its partners and spares hidden a marker cannot be predicted
     hidden = frame.copy()
     hidden[model.partners[k][:len(model.partners[k]) - 2]] = np.nan
     assert np.isnan(model.predict(hidden)[k]).all()
+
+
+def test_subject_model_spares_stand_in_for_a_hidden_partner(rom_model):
+    tr, p, model = rom_model
+    plain = SubjectModel.fit(p, n_spares=0)
+    for name in ("CLAV", "LKNE", "RHEE"):
+        k = CMU.index(name)
+        prim = model.primary_partners(k)
+        np.testing.assert_array_equal(prim, plain.partners[k])
+        assert len(model.partners[k]) > len(prim), name            # it has spares
+        frames = p[::7]
+        # three or more partners seen: the spares take no part
+        d = np.linalg.norm(model.predict(frames, markers=[k])[:, k] - plain.predict(frames, markers=[k])[:, k],
+                           axis=-1)
+        assert np.nanmax(d) < 1e-6, name
+        # a partner hidden, down to two: only the spares give a prediction, near the marker
+        hidden = frames.copy()
+        hidden[:, prim[:len(prim) - 2]] = np.nan
+        assert np.isnan(plain.predict(hidden, markers=[k])[:, k]).all()
+        got = model.predict(hidden, markers=[k])[:, k]
+        ok = ~np.isnan(got[:, 0])
+        assert ok.mean() > 0.9, name
+        err = np.linalg.norm(got[ok] - tr.points_mm[::7][ok, k], axis=-1)
+        assert np.median(err) < 6.0, (name, np.median(err))
 
 
 def test_subject_model_fallback_and_small_input():
@@ -414,7 +441,13 @@ def test_subject_model_dict_round_trip(static_model):
     for a, b in zip(model.local_mm, back.local_mm):
         np.testing.assert_allclose(a, b, atol=1e-4)
     np.testing.assert_allclose(back.err_mm, model.err_mm, equal_nan=True)
+    for a, b in zip(model.weights, back.weights):
+        np.testing.assert_array_equal(a, b)
     np.testing.assert_allclose(back.predict(tr.points_mm[:10]), model.predict(tr.points_mm[:10]), atol=1e-3)
+    # a model saved before spares existed (no weights): every partner at weight 1
+    d.pop("weights")
+    old = SubjectModel.from_dict(d)
+    assert all((w == 1.0).all() and w.shape == pk.shape for w, pk in zip(old.weights, old.partners))
 
 
 def test_subject_model_dict_round_trip_with_empty_predictor(rom_model):
@@ -433,6 +466,9 @@ def test_subject_model_dict_round_trip_with_empty_predictor(rom_model):
     (lambda d: d["partners"].__setitem__(4, d["partners"][4][:-1]), "predictor of marker 4 is inconsistent"),
     (lambda d: d["partners"][5].__setitem__(0, 41), "predictor of marker 5 is inconsistent"),
     (lambda d: d["partners"][6].__setitem__(0, -1), "predictor of marker 6 is inconsistent"),
+    (lambda d: d["weights"].__setitem__(7, d["weights"][7][:-1]), "one non-negative weight per partner"),
+    (lambda d: d["weights"][8].__setitem__(0, -1.0), "one non-negative weight per partner"),
+    (lambda d: d["weights"].pop(), "one non-negative weight per partner"),
 ])
 def test_subject_model_from_dict_rejects(static_model, mutate, fragment):
     _, model = static_model
