@@ -30,6 +30,7 @@ heel taken for the ankle) loses when its children fail to fit.
 
 from __future__ import annotations
 
+import heapq
 import logging
 from operator import itemgetter
 from dataclasses import dataclass, field
@@ -132,6 +133,9 @@ class MatchOptions:
         :attr:`~kdlabel.engine.template.SegmentModel.extras_dist_mm`): weight
         of an extra point that no track explains, and the spread of its
         distances (absolute, scaled, plus relative to the distance).
+    best_first : bool
+        Enumerate a segment's assignments best placement first (up to
+        *max_hypotheses*), not depth first.
     use_kdtree : bool
         Generate correspondences with the local k-d tree (the paper's method).
     cache_results : int
@@ -188,6 +192,7 @@ class MatchOptions:
     mirror_weight: float = 1.0
     mirror_rel: float = 0.08
     mirror_check: float = 3.0
+    best_first: bool = True
     extra_weight: float = 1.0
     extra_abs_mm: float = 8.0
     extra_rel: float = 0.05
@@ -479,9 +484,21 @@ class _Matcher:
                 allowed[(i, i2)] = ok & rigid
         return allowed, dt
 
-    def _search(self, order, cands, anchors, allowed, allow_missing, missable=None, limit=None):
+    def _search(self, order, cands, anchors, allowed, allow_missing, missable=None, limit=None, costs=None,
+                miss_cost=None):
+        """Assignments of tracks to the free markers (``order``), consistent pair by pair.
+
+        With ``costs`` ((m, n_tracks) placement cost of every candidate) and
+        ``miss_cost`` ((m,) cost of leaving a marker out), the assignments come
+        best first by their summed cost (a uniform-cost search), so that the
+        *limit* kept are the most plausible ones even when many extra points
+        compete; without, in depth-first order.
+        """
         o = self.o
         limit = limit or o.max_hypotheses
+        if costs is not None:
+            return self._best_first(order, cands, anchors, allowed, allow_missing, missable, limit, costs,
+                                    miss_cost)
         out = []
         cand_arr = {i: np.asarray(cands[i], dtype=int) for i in order}
 
@@ -513,6 +530,72 @@ class _Matcher:
                 del assigned[i]
 
         rec(0, dict(anchors), set(j for _, j in anchors), 0)
+        return out
+
+    def _best_first(self, order, cands, anchors, allowed, allow_missing, missable, limit, costs, miss_cost):
+        """Uniform-cost enumeration, lazily: a node is a prefix plus a position in the
+        cost-sorted list of the options at the next level that are compatible with the
+        prefix (computed once per prefix); popping it pushes its next sibling and its first
+        child, so each output costs a few heap operations however many candidates there are."""
+        n_lv = len(order)
+        base = tuple(anchors)
+        if n_lv == 0:
+            return [dict(base)]
+        opts_t, opts_c = [], []
+        for i in order:
+            c = np.asarray(cands[i], dtype=int)
+            cc = costs[i, c]
+            if missable is None or i in missable:
+                c = np.append(c, -1)
+                cc = np.append(cc, miss_cost[i])
+            srt = np.argsort(cc, kind="stable")
+            opts_t.append(c[srt])
+            opts_c.append(cc[srt])
+        step_min = [float(cc[0]) if cc.size else np.inf for cc in opts_c]
+        rest = np.concatenate([np.cumsum(step_min[::-1])[::-1], [0.0]])
+        rest = np.where(np.isfinite(rest), rest, 0.0)
+
+        def valid(k, prefix, n_missing):
+            """Option indices at level k compatible with the prefix, in cost order."""
+            t = opts_t[k]
+            ok = np.ones(t.size, dtype=bool)
+            i = order[k]
+            real = t >= 0
+            tr = np.maximum(t, 0)
+            for i2, j2 in base + prefix:
+                if j2 >= 0:
+                    ok &= ~real | (allowed[(i, i2)][tr, j2] & (t != j2))
+            if n_missing >= allow_missing:
+                ok &= real
+            return np.flatnonzero(ok)
+
+        out = []
+        heap = []
+        tie = 0
+
+        def push(g_prefix, prefix, n_missing, vl, pos):
+            nonlocal tie
+            if pos >= vl.size:
+                return
+            k = len(prefix)
+            a = int(vl[pos])
+            g = g_prefix + float(opts_c[k][a])
+            tie += 1
+            heapq.heappush(heap, (g + float(rest[k + 1]), tie, g_prefix, prefix, n_missing, vl, pos))
+
+        push(0.0, (), 0, valid(0, (), 0), 0)
+        while heap and len(out) < limit:
+            _, _, g_prefix, prefix, n_missing, vl, pos = heapq.heappop(heap)
+            push(g_prefix, prefix, n_missing, vl, pos + 1)             # next sibling
+            k = len(prefix)
+            a = int(vl[pos])
+            tk = int(opts_t[k][a])
+            assigned = prefix + ((order[k], tk),)
+            n_m = n_missing + int(tk < 0)
+            if k + 1 == n_lv:
+                out.append(dict(base + assigned))
+                continue
+            push(g_prefix + float(opts_c[k][a]), assigned, n_m, valid(k + 1, assigned, n_m), 0)   # first child
         return out
 
     def _root_search(self, sm, var, tol, free, allow_missing, missable):
@@ -683,13 +766,16 @@ class _Matcher:
         # A variable marker may always be absent (trials often lack wands); bony markers
         # only when nothing else fits.
         var_free = {i for i in free if var[i]}
+        miss_cost = np.where(var, o.missing_penalty_variable, o.missing_penalty)
         plans = [(min(1, max_missing), var_free)] + [(k, set(free)) for k in range(0, max_missing + 1)]
         for allow_missing, missable in plans:
             if root and not anchors:
                 hyps = self._root_search(sm, var, tol, free, allow_missing, missable)
             else:
                 hyps = self._search(order, cands, anchors, allowed, allow_missing, missable,
-                                    limit=o.max_hypotheses_root if root else o.max_hypotheses)
+                                    limit=o.max_hypotheses_root if root else o.max_hypotheses,
+                                    costs=place if (ctx is not None and o.best_first) else None,
+                                    miss_cost=miss_cost)
             if hyps:
                 n_assigned = (_hyp_array(hyps)[1] >= 0).sum(axis=1)
                 hyps = [hyps[r] for r in np.flatnonzero(n_assigned >= min(m_total, 2))]

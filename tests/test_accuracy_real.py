@@ -55,9 +55,9 @@ _PYCGM_STATIC = _xfail("measured 92.3 % correct, 6.7 % false: LTHI on a thigh-cl
                        "61 mm away; LHEE on an unlabeled point that keeps the static's heel distances (the "
                        "file's own LHEE wanders 65-112 mm from LANK, 98 in the static), RHEE on a second "
                        "point 3-15 mm from it that jumps away at times")
-_PYCGM_BUILTIN = _xfail("measured 15.4 % correct, 68.7 % false: the pelvis is right, the thorax is matched "
-                        "to the wrong points among 42 extra markers (the search's hypothesis cap is reached "
-                        "before the right combination), and the limbs follow it")
+_PYCGM_BUILTIN = _xfail("measured 56.4 % correct, 32.8 % false: pelvis, thorax and arms right; the head takes "
+                        "extra head markers, and both legs are matched shifted by one marker (KNE on TIB, TIB "
+                        "on ANK, ANK on a foot-model marker) among 42 extra markers")
 
 
 CASES = [
