@@ -101,6 +101,20 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
     assert sc.false <= FALSE_MAX, msg
 
 
+def test_model_build_keeps_extra_markers_not_model_points():
+    """``model build`` keeps a trial's unlabeled extra markers as segment extras, never the
+    points a model computed: pycgm_test_static's 38 extra leg markers sit on the shanks and
+    feet; pig_BELT_C_static's 40-odd undeclared Nexus model points (joint centres, segment
+    axes) give none."""
+    pycgm = _template("pig", "pycgm_test_static.c3d")
+    n = {name: len(sm.extras_dist_mm) for name, sm in pycgm.segments.items()}
+    for side in "LR":
+        assert n[f"{side}_shank"] >= 6 and n[f"{side}_foot"] >= 6, n
+    assert sum(n.values()) <= 60, n
+    belt = _template("pig", "pig_BELT_C_static.c3d")
+    assert all(len(sm.extras_dist_mm) == 0 for sm in belt.segments.values())
+
+
 def test_pycgm_extra_leg_markers_take_no_label():
     """pycgm_test_movement has 42 extra markers (medial knee and ankle, thigh and shank clusters, a
     foot model) that its static trial has too, unlabeled. The static's template records them as
