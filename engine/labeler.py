@@ -97,6 +97,13 @@ class LabelOptions:
         the calibration's tracks only, with their matching confidence, and
         skips the subject model (what a live calibration window needs: about
         a third faster).
+    late_tracks, late_min_frames, late_std_mm, late_abs_mm, late_rel : bool, int, float, float, float
+        After matching, give markers the calibration left out the tracks too
+        short to take part in it that keep the template's distances to the
+        marker's labeled segment mates (seen with them in *late_min_frames*
+        frames, distance std within *late_std_mm*, mean within
+        max(*late_abs_mm*, *late_rel* of the distance), half of it for
+        variable markers); see :func:`_late_tracks`.
     match : MatchOptions
     """
 
@@ -115,6 +122,11 @@ class LabelOptions:
     min_fraction: float = 0.3
     max_iter: int = 4
     assign_fragments: bool = True
+    late_tracks: bool = True
+    late_min_frames: int = 20
+    late_std_mm: float = 10.0
+    late_abs_mm: float = 25.0
+    late_rel: float = 0.2
     match: MatchOptions = field(default_factory=MatchOptions)
 
 
@@ -214,6 +226,64 @@ def choose_window(present: np.ndarray, *, length: int) -> tuple[int, int]:
     return s, s + length
 
 
+def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOptions) -> None:
+    """Label, in place, markers the calibration left out with tracks too short to take part in it.
+
+    A marker whose trajectory the trial cuts into pieces each shorter than
+    ``min_coverage`` of the window (a toe seen in two halves) has no
+    calibration track. A track still unlabeled is that marker when it keeps
+    the template's distances (at the subject's scale) to at least two
+    labeled markers of one of the marker's segments, rigidly (distance std
+    within ``late_std_mm``), and no other track that overlaps it in time
+    (by more than a few frames) does: the pieces of one marker never
+    overlap, so all of them are taken.
+    """
+    ms = template.marker_set
+    present = ~np.isnan(track_pts[..., 0])
+    marker_track = {int(m): int(j) for j, m in enumerate(tm) if m >= 0}
+    variable = set(ms.variable)
+    for k in range(ms.n_markers):
+        if k in marker_track or not template.present[k]:
+            continue
+        unl = np.flatnonzero((tm < 0) & (present.sum(0) >= o.late_min_frames))
+        if unl.size == 0:
+            return
+        found = None
+        for seg in ms.segments:
+            idx = list(ms.segment_indices(seg.name))
+            if k not in idx:
+                continue
+            mates = [m for m in idx if m != k and m in marker_track and template.present[m]]
+            if len(mates) < 2:
+                continue
+            tr = [marker_track[m] for m in mates]
+            dt = template.dist_mean_mm[k, mates] * scale
+            loose = ms.markers[k] in variable or any(ms.markers[m] in variable for m in mates)
+            tol = np.maximum(o.late_abs_mm, (0.5 if loose else o.late_rel) * dt)
+            ok = []
+            for c in unl:
+                both = present[:, c] & present[:, tr].all(axis=1)
+                if both.sum() < o.late_min_frames:
+                    continue
+                d = np.linalg.norm(track_pts[both][:, tr] - track_pts[both][:, [c]], axis=-1)
+                if (d.std(axis=0) <= o.late_std_mm).all() and (np.abs(d.mean(axis=0) - dt) <= tol).all():
+                    ok.append(int(c))
+            if not ok:
+                continue
+            span = present[:, ok]
+            both_seen = (span.sum(axis=1) > 1).sum()
+            if both_seen > max(5, 0.05 * span.sum(axis=0).min()):
+                continue                      # two fitting tracks at once: ambiguous
+            # (A few common frames: a stitch took a stray piece; the fragment assignment
+            # unlabels what strays from the marker's prediction.)
+            found = ok
+            break
+        if found:
+            for c in found:
+                tm[c], tc[c] = k, 0.5
+            marker_track[k] = found[0]
+
+
 def _sample_frames(present_w, n_samples):
     """Frames of the window with the most tracks present, spread evenly."""
     n = present_w.shape[0]
@@ -264,6 +334,8 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
     tc = np.zeros(n_tracks)
     tm[ids] = match.track_marker
     tc[ids] = match.track_confidence
+    if o.late_tracks:
+        _late_tracks(track_pts, tm, tc, template, match.scale, o)
     return Calibration(window=(w0, w1), track_ids=ids, clusters=clusters.labels, part=clusters.part,
                        match=match, track_marker=tm, track_confidence=tc)
 

@@ -47,15 +47,11 @@ def _xfail(reason):
     return pytest.mark.xfail(strict=True, reason=reason)
 
 
-_BELT_BUILTIN = _xfail("measured 97.2 % correct, 0.0 % false: LFIN is never labeled with the generic "
-                       "template (its hand shape and side cue fit this subject's finger marker worse than "
-                       "leaving it out costs, and a computed centre of mass moving with the hand within "
-                       "25 mm blocks labeling it by elimination)")
 _PYCGM_STATIC = _xfail("measured 92.3 % correct, 6.7 % false: LTHI on a thigh-cluster marker rigid with it "
                        "61 mm away; LHEE on an unlabeled point that keeps the static's heel distances (the "
                        "file's own LHEE wanders 65-112 mm from LANK, 98 in the static), RHEE on a second "
                        "point 3-15 mm from it that jumps away at times")
-_PYCGM_BUILTIN = _xfail("measured 56.4 % correct, 32.8 % false: pelvis, thorax and arms right; the head takes "
+_PYCGM_BUILTIN = _xfail("measured 64.1 % correct, 32.8 % false: pelvis, thorax and arms right; the head takes "
                         "extra head markers, and both legs are matched shifted by one marker (KNE on TIB, TIB "
                         "on ANK, ANK on a foot-model marker) among 42 extra markers")
 
@@ -70,7 +66,7 @@ CASES = [
     ("cmu41", "builtin", "cmu_07_12.c3d"),
     ("cmu41", "builtin", "cmu_16_07.c3d"),
     ("pig", "pig_BELT_C_static.c3d", "pig_BELT_C_motion.c3d"),
-    pytest.param("pig", "builtin", "pig_BELT_C_motion.c3d", marks=_BELT_BUILTIN),
+    ("pig", "builtin", "pig_BELT_C_motion.c3d"),
     pytest.param("pig", "pycgm_test_static.c3d", "pycgm_test_movement.c3d", marks=_PYCGM_STATIC),
     pytest.param("pig", "builtin", "pycgm_test_movement.c3d", marks=_PYCGM_BUILTIN),
 ]

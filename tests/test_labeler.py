@@ -108,3 +108,34 @@ def test_trial_missing_a_marker_entirely(missing):
     assert sc.correct >= 0.96, str(sc)
     assert (res.assignment[:, gone] < 0).all()
     assert not np.isin(res.assignment, np.flatnonzero(truth < 0)).any(), "a ghost took a marker's label"
+
+
+def test_marker_seen_in_two_short_halves_is_labeled():
+    """LFIN's trajectory comes in two pieces, each under half the trial (the calibration window),
+    0.7 s apart (too far to be stitched): no calibration track is LFIN, and its hand has only two
+    other markers, so neither the subject model nor the template can predict it. The tracks
+    too short for calibration that keep the template's distances to LWRA and LWRB are LFIN."""
+    from kdlabel.engine.labeler import LabelOptions
+
+    tr = _trial(11, duration_s=4.0)
+    ms = builtin_marker_set("cmu41")
+    tmpl = builtin_template("cmu41")
+    k = ms.index("LFIN")
+    n = tr.points_mm.shape[0]
+    a, b = int(0.42 * n), int(0.58 * n)
+    pts = tr.points_mm.copy()
+    first, second = pts[:, k].copy(), pts[:, k].copy()
+    first[a:] = np.nan
+    second[:b] = np.nan
+    pts = np.concatenate([np.delete(pts, k, axis=1), first[:, None], second[:, None]], axis=1)
+    truth = np.array([m for m in range(ms.n_markers) if m != k] + [k, k])
+    rng = np.random.default_rng(0)
+    order = rng.permutation(pts.shape[1])
+    pts, truth = pts[:, order], truth[order]
+    res = label_trial(pts, tmpl, rate_hz=tr.rate_hz)
+    sc = score(res.assignment, truth, pts, ms)
+    assert sc.per_marker_missed.get("LFIN", 0) <= 0.02 * (n - (b - a)), sc
+    assert sc.false == 0.0, sc
+    # Without that step LFIN is never labeled.
+    off = label_trial(pts, tmpl, rate_hz=tr.rate_hz, options=LabelOptions(late_tracks=False))
+    assert score(off.assignment, truth, pts, ms).per_marker_missed.get("LFIN", 0) >= 0.9 * (n - (b - a))
