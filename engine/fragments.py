@@ -397,8 +397,8 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         if len(cur) >= 3:
             groups.append(cur)
         for g in groups:
-            if len(g) > 60:
-                continue
+            if len(g) > 12:
+                continue          # a long chain of near-equal means: surface points, not axes
             sub = dd[:, g]
             with np.errstate(invalid="ignore"):
                 diff = sub[:, :, None] - sub[:, None, :]

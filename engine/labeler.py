@@ -97,6 +97,13 @@ class LabelOptions:
         the calibration's tracks only, with their matching confidence, and
         skips the subject model (what a live calibration window needs: about
         a third faster).
+    assign_segments, segment_min_frames, segment_rigid_mm, segment_abs_mm, segment_sigmas : bool, int, float, float, float
+        After the fragment assignment, label whole segments that reappear
+        unlabeled (see :func:`_assign_segments`): fragments seen together for
+        *segment_min_frames* frames whose distances to each other and to
+        the labeled markers rigid with them (distance std within
+        *segment_rigid_mm*) match the subject's within *segment_abs_mm* +
+        *segment_sigmas* learned stds.
     late_tracks, late_min_frames, late_std_mm, late_abs_mm, late_rel : bool, int, float, float, float
         After matching, give markers the calibration left out the tracks too
         short to take part in it that keep the template's distances to the
@@ -122,6 +129,11 @@ class LabelOptions:
     min_fraction: float = 0.3
     max_iter: int = 4
     assign_fragments: bool = True
+    assign_segments: bool = True
+    segment_min_frames: int = 10
+    segment_rigid_mm: float = 12.0
+    segment_abs_mm: float = 10.0
+    segment_sigmas: float = 4.0
     late_tracks: bool = True
     late_min_frames: int = 20
     late_std_mm: float = 10.0
@@ -472,6 +484,128 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     return frag_label, frag_conf
 
 
+def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: Template,
+                     options: LabelOptions) -> bool:
+    """Label whole segments that reappear unlabeled; returns whether any fragment was labeled.
+
+    A marker is predicted from labeled partners; when a whole segment is
+    lost and comes back (a foot hidden behind the other leg), its markers are
+    each other's partners and none can be predicted. Here unlabeled
+    fragments seen together are matched to a segment's markers by the
+    subject's own distances (learned from what is labeled): every pair of
+    them, and each of them to the labeled markers of the neighbouring
+    segments that stay rigid with it, within a few learned stds. A segment is
+    labeled when one assignment of at least three of its markers fits and no
+    other fits as many.
+    """
+    o = options
+    ms = template.marker_set
+    n_frames = points.shape[0]
+    n_markers = ms.n_markers
+    assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
+    lab = _gather(points, assign)
+    rows = np.flatnonzero((assign >= 0).sum(axis=1) >= 3)
+    if rows.size > 400:
+        rows = rows[np.linspace(0, rows.size - 1, 400).round().astype(int)]
+    sd, mean, cnt = distance_std(lab[rows], min_count=o.segment_min_frames)
+    rigid = np.where(np.isnan(sd), False, sd <= o.segment_rigid_mm)
+    unl = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
+    if unl.size < 3:
+        return False
+    changed = False
+    for seg in ms.segments:
+        idx = [m for m in ms.segment_indices(seg.name) if cnt[m, m] > 0 or np.isfinite(mean[m]).any()]
+        if len(idx) < 3:
+            continue
+        unl = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
+        if unl.size < 3:
+            break
+        got = _fit_segment(points, frags, unl, idx, assign, lab, mean, sd, rigid, ms, o)
+        if got is None:
+            continue
+        for m, k in got.items():
+            fr = slice(frags.start[k], frags.stop[k])
+            if (assign[fr, m] >= 0).any():
+                continue
+            frag_label[k], frag_conf[k] = m, 0.5
+            assign[fr, m] = frags.column[k]
+            changed = True
+        lab = _gather(points, assign)
+    return changed
+
+
+def _fit_segment(points, frags, unl, idx, assign, lab, mean, sd, rigid, ms, o):
+    """The unique assignment {marker: fragment} of >= 3 of a segment's markers (see _assign_segments)."""
+    tol = lambda a, b: o.segment_abs_mm + o.segment_sigmas * sd[a, b]          # noqa: E731
+    start, stop = frags.start[unl], frags.stop[unl]
+    u = unl.size
+    # Mean and std of the distance of every pair of unlabeled fragments over their common frames.
+    pd = np.full((u, u), np.nan)
+    ps = np.full((u, u), np.inf)
+    for a in range(u):
+        for b in range(a + 1, u):
+            lo, hi = max(start[a], start[b]), min(stop[a], stop[b])
+            if hi - lo < o.segment_min_frames:
+                continue
+            d = np.linalg.norm(points[lo:hi, frags.column[unl[a]]] - points[lo:hi, frags.column[unl[b]]], axis=-1)
+            pd[a, b] = pd[b, a] = float(d.mean())
+            ps[a, b] = ps[b, a] = float(d.std())
+    # Which fragment may be which marker: the marker is not labeled in its frames, and it keeps
+    # its distances to the labeled markers it is rigid with (at least one such anchor).
+    fit = np.zeros((len(idx), u), dtype=bool)
+    for i, m in enumerate(idx):
+        anchors = [a for a in np.flatnonzero(rigid[m]) if a not in idx]
+        for c in range(u):
+            fr = slice(start[c], stop[c])
+            if (assign[fr, m] >= 0).any():
+                continue
+            x = points[fr, frags.column[unl[c]]]
+            n_ok = n_bad = 0
+            for a in anchors:
+                seen = ~np.isnan(lab[fr, a, 0])
+                if seen.sum() < o.segment_min_frames:
+                    continue
+                d = np.linalg.norm(x[seen] - lab[fr, a][seen], axis=-1)
+                if (abs(float(d.mean()) - mean[m, a]) <= tol(m, a)
+                        and float(d.std()) <= max(o.segment_rigid_mm, 2.0 * sd[m, a])):
+                    n_ok += 1
+                else:
+                    n_bad += 1
+            # Most anchors agree (a marker rigid with another over the labeled frames may not be
+            # over these).
+            fit[i, c] = n_ok >= 1 and n_ok >= n_bad
+    best, found = [], []
+
+    def ok_pair(i, c, i2, c2):
+        m, m2 = idx[i], idx[i2]
+        if not np.isfinite(pd[c, c2]) or not np.isfinite(mean[m, m2]):
+            return False
+        return abs(pd[c, c2] - mean[m, m2]) <= tol(m, m2) and ps[c, c2] <= o.segment_rigid_mm
+
+    def rec(i, chosen):
+        if len(found) > 50:
+            return
+        if i == len(idx):
+            if sum(c >= 0 for c in chosen) >= 3:
+                found.append(tuple(chosen))
+            return
+        for c in np.flatnonzero(fit[i]):
+            if c in chosen:
+                continue
+            if all(ok_pair(i, c, i2, c2) for i2, c2 in enumerate(chosen) if c2 >= 0):
+                rec(i + 1, chosen + [int(c)])
+        rec(i + 1, chosen + [-1])
+
+    rec(0, [])
+    if not found:
+        return None
+    size = [sum(c >= 0 for c in f) for f in found]
+    top = [f for f, n in zip(found, size) if n == max(size)]
+    if len(top) != 1:
+        return None
+    return {idx[i]: int(unl[c]) for i, c in enumerate(top[0]) if c >= 0}
+
+
 def _assignment(frags: Fragments, frag_label, frag_conf, n_frames, n_markers):
     """(n_frames, n_markers) column per marker from fragment labels; overlaps keep the most confident."""
     assign = np.full((n_frames, n_markers), -1, dtype=np.int64)
@@ -591,6 +725,12 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp, last)
     if set(np.unique(frag_label[frag_label >= 0]).tolist()) - before:
         # Markers first seen outside the calibration: refit on everything labeled, one more pass.
+        assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
+        model = SubjectModel.fit(_gather(p, assign), fallback=fb)
+        frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp,
+                                                  last)
+    if o.assign_segments and _assign_segments(p, frags, frag_label, frag_conf, template, o):
+        # Whole segments found again: the subject model follows them from there.
         assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
         model = SubjectModel.fit(_gather(p, assign), fallback=fb)
         frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp,

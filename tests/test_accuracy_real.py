@@ -193,3 +193,31 @@ def test_real_unlabeled_aml_trial_is_labeled_plausibly():
         sd, _, cnt = distance_std(pts[:, idx], max_samples=400)
         sd = np.where(cnt >= 50, sd, np.nan)
         assert np.nanmax(sd) < 25.0, f"segment {seg.name}: labeled markers not rigid ({np.nanmax(sd):.1f} mm)"
+
+
+def test_whole_foot_hidden_and_back_is_labeled_again():
+    """cmu_07_01 with the right foot (RANK, RHEE, RTOE, RMT5) hidden for 0.6 s at once, mid-trial,
+    and back as four new columns (too late to be stitched): the four are each other's partners,
+    so no marker of the foot can be predicted from labeled ones; they are matched again as a
+    segment, by the subject's own distances to each other and to the labeled shank."""
+    from kdlabel.engine.labeler import LabelOptions
+
+    ms = builtin_marker_set("cmu41")
+    tmpl = _template("cmu41", "cmu_02_05.c3d")
+    trial = read_c3d(shared_path("cmu_07_01.c3d"))
+    col_marker = truth_markers(trial.names, ms)
+    pts = trial.points_mm.copy()
+    n = pts.shape[0]
+    gap = slice(n // 2, n // 2 + int(0.6 * trial.rate_hz))
+    foot = [int(np.flatnonzero(col_marker == ms.index(m))[0]) for m in ("RANK", "RHEE", "RTOE", "RMT5")]
+    after = pts[:, foot].copy()
+    after[:gap.stop] = np.nan
+    pts[gap.start:, foot] = np.nan
+    pts = np.concatenate([pts, after], axis=1)
+    cm = np.concatenate([col_marker, col_marker[foot]])
+    x, truth = unlabeled_input(pts, cm, rate_hz=trial.rate_hz, seed=0, fragmented=False)
+    sc = score(label_trial(x, tmpl, rate_hz=trial.rate_hz).assignment, truth, x, ms)
+    assert sc.correct >= CORRECT_MIN and sc.false <= FALSE_MAX, f"{sc}; missed {sc.per_marker_missed}"
+    off = label_trial(x, tmpl, rate_hz=trial.rate_hz, options=LabelOptions(assign_segments=False))
+    sc_off = score(off.assignment, truth, x, ms)
+    assert sc_off.correct < sc.correct, f"without segment matching: {sc_off}"

@@ -20,9 +20,9 @@ def _trial(seed, motion="rom", duration_s=6.0, marker_set="cmu41", height_m=1.75
 
 @pytest.mark.parametrize("seed, height_m", [
     (3, 1.60),
-    pytest.param(4, 1.90, marks=pytest.mark.xfail(strict=True, reason=(
-        "measured 96.7 % correct, 0 % false: the right foot of this subject is unlabeled for "
-        "~118 frames (one fragment each of RANK/RHEE/RTOE/RMT5 not re-identified)"))),
+    # The right foot of this subject comes back as four unlabeled fragments at once (each the
+    # others' partners): 96.7 % correct before whole segments were matched again.
+    (4, 1.90),
 ])
 def test_varied_synthetic_subject_fragmented(seed, height_m):
     tr = _trial(seed, height_m=height_m)
