@@ -507,14 +507,15 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
     rows = np.flatnonzero((assign >= 0).sum(axis=1) >= 3)
     if rows.size > 400:
         rows = rows[np.linspace(0, rows.size - 1, 400).round().astype(int)]
-    sd, mean, cnt = distance_std(lab[rows], min_count=o.segment_min_frames)
+    sd, mean, _ = distance_std(lab[rows], min_count=o.segment_min_frames)
     rigid = np.where(np.isnan(sd), False, sd <= o.segment_rigid_mm)
+    learned = (~np.isnan(lab[rows][..., 0])).sum(axis=0) >= o.segment_min_frames     # (n_markers,)
     unl = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
     if unl.size < 3:
         return False
     changed = False
     for seg in ms.segments:
-        idx = [m for m in ms.segment_indices(seg.name) if cnt[m, m] > 0 or np.isfinite(mean[m]).any()]
+        idx = [m for m in ms.segment_indices(seg.name) if learned[m]]
         if len(idx) < 3:
             continue
         unl = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
@@ -536,7 +537,9 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
 
 def _fit_segment(points, frags, unl, idx, assign, lab, mean, sd, rigid, ms, o):
     """The unique assignment {marker: fragment} of >= 3 of a segment's markers (see _assign_segments)."""
-    tol = lambda a, b: o.segment_abs_mm + o.segment_sigmas * sd[a, b]          # noqa: E731
+    def tol(a, b):
+        return o.segment_abs_mm + o.segment_sigmas * sd[a, b]
+
     start, stop = frags.start[unl], frags.stop[unl]
     u = unl.size
     # Mean and std of the distance of every pair of unlabeled fragments over their common frames.
