@@ -340,7 +340,8 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
     timings["clustering"] = time.perf_counter() - t
     t = time.perf_counter()
     rows = _sample_frames(present[w0:w1][:, ids], o.n_samples)
-    match = match_articulated(template, win[rows], std, mean, options=o.match, cluster_labels=clusters.labels)
+    match = match_articulated(template, win[rows], std, mean, options=o.match, cluster_labels=clusters.labels,
+                              coverage=present[w0:w1][:, ids].mean(axis=0))
     timings["matching"] = time.perf_counter() - t
     tm = np.full(n_tracks, -1)
     tc = np.zeros(n_tracks)

@@ -136,6 +136,9 @@ class MatchOptions:
     best_first : bool
         Enumerate a segment's assignments best placement first (up to
         *max_hypotheses*), not depth first.
+    coverage_weight : float
+        Score per assigned track and fraction of the window it is missing
+        (when :func:`match_articulated` is given the coverage).
     use_kdtree : bool
         Generate correspondences with the local k-d tree (the paper's method).
     cache_results : int
@@ -193,6 +196,7 @@ class MatchOptions:
     mirror_rel: float = 0.08
     mirror_check: float = 3.0
     best_first: bool = True
+    coverage_weight: float = 2.0
     extra_weight: float = 1.0
     extra_abs_mm: float = 8.0
     extra_rel: float = 0.05
@@ -294,6 +298,7 @@ class _Matcher:
         self.shape_weight = opts.shape_weight
         self.scale0 = None
         self._unlabeled_mask = None   # (n_tracks,) bool: tracks unlabeled in the current match
+        self.missing_cover = None     # (n_tracks,) fraction of the window a track is not seen
 
     # ---- poses of labeled segments -----------------------------------------
     def segment_frames(self, seg_name, marker_track, scale):
@@ -855,6 +860,8 @@ class _Matcher:
         o = self.o
         h = trs.shape[0]
         total = missing_pen + place[np.array(idx_l)[None, :], trs].sum(axis=1)
+        if self.missing_cover is not None and o.coverage_weight:
+            total = total + o.coverage_weight * self.missing_cover[trs].sum(axis=1)
         if anchor_tracks:
             allt = np.concatenate([trs, np.broadcast_to(anchor_tracks, (h, len(anchor_tracks)))], 1)
         else:
@@ -968,7 +975,8 @@ def _root_scale(mt: _Matcher, template: Template, seg, tracks):
 
 @quiet_nan
 def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.ndarray, mean_mm: np.ndarray, *,
-                      options: MatchOptions | None = None, cluster_labels=None) -> ArticulatedMatch:
+                      options: MatchOptions | None = None, cluster_labels=None,
+                      coverage=None) -> ArticulatedMatch:
     """Label tracks segment by segment, from the root through shared markers.
 
     Parameters
@@ -982,6 +990,10 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     cluster_labels : ndarray of shape (n_tracks,), optional
         Rigid clusters from the spectral clustering; hypotheses spread over
         several clusters pay a small penalty.
+    coverage : ndarray of shape (n_tracks,), optional
+        Fraction of the window each track is seen in: a marker is seen most
+        of the time, a ghost beside it less, so shorter tracks pay
+        ``coverage_weight`` per missing fraction.
 
     Returns
     -------
@@ -996,6 +1008,11 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
         if np.shape(a) != (n_tr, n_tr):
             raise ValueError(f"{name}: expected shape ({n_tr}, {n_tr}), got {np.shape(a)}")
     mt = _Matcher(template, x, np.asarray(std_mm, float), np.asarray(mean_mm, float), opts, cluster_labels)
+    if coverage is not None:
+        cov = np.asarray(coverage, dtype=float)
+        if cov.shape != (n_tr,):
+            raise ValueError(f"coverage: expected shape ({n_tr},), got {cov.shape}")
+        mt.missing_cover = 1.0 - np.clip(cov, 0.0, 1.0)
     ms = template.marker_set
     # A first scale estimate from the size of the whole cloud bounds the root search;
     # the root's own fit then refines it.

@@ -47,11 +47,10 @@ def _xfail(reason):
     return pytest.mark.xfail(strict=True, reason=reason)
 
 
-_PYCGM_STATIC = _xfail("measured 92.3 % correct, 6.7 % false: LTHI on a thigh-cluster marker rigid with it "
+_PYCGM_STATIC = _xfail("measured 94.9 % correct, 4.4 % false: LTHI on a thigh-cluster marker rigid with it "
                        "61 mm away; LHEE on an unlabeled point that keeps the static's heel distances (the "
-                       "file's own LHEE wanders 65-112 mm from LANK, 98 in the static), RHEE on a second "
-                       "point 3-15 mm from it that jumps away at times")
-_PYCGM_BUILTIN = _xfail("measured 64.1 % correct, 32.8 % false: pelvis, thorax and arms right; the head takes "
+                       "file's own LHEE wanders 65-112 mm from LANK, 98 in the static)")
+_PYCGM_BUILTIN = _xfail("measured 64.1 % correct, 33.3 % false: pelvis, thorax and arms right; the head takes "
                         "extra head markers, and both legs are matched shifted by one marker (KNE on TIB, TIB "
                         "on ANK, ANK on a foot-model marker) among 42 extra markers")
 
@@ -116,10 +115,11 @@ def test_pycgm_extra_leg_markers_take_no_label():
     foot model) that its static trial has too, unlabeled. The static's template records them as
     extras of their segments, and the matching prefers the labeling that leaves a point where each
     one should be: the knee, shank, ankle and toe markers of both legs keep their labels (before,
-    LKNE, LANK, RKNE, RTIB and RANK were on extra markers in every frame). The whole case stays a
-    strict xfail above."""
+    LKNE, LANK, RKNE, RTIB and RANK were on extra markers in every frame). RHEE keeps its label
+    against a second point 3-15 mm from it that jumps away at times, because calibration tracks
+    seen less of the window pay for it. The whole case stays a strict xfail above."""
     sc, _ = run_case("pig", "pycgm_test_static.c3d", "pycgm_test_movement.c3d")
-    legs = [f"{s}{m}" for s in "LR" for m in ("KNE", "TIB", "ANK", "TOE")]
+    legs = [f"{s}{m}" for s in "LR" for m in ("KNE", "TIB", "ANK", "TOE")] + ["RHEE"]
     wrong = {m: (sc.per_marker_false.get(m, 0), sc.per_marker_missed.get(m, 0)) for m in legs
              if sc.per_marker_false.get(m, 0) or sc.per_marker_missed.get(m, 0) > 2}
     assert not wrong, f"(false, missed) frames per leg marker: {wrong}; {sc}"
