@@ -533,12 +533,17 @@ def _attach_extras(p, ex, marker_set, *, reach_mm, tie_mm, rigid_mm, min_seen, m
     out = {seg.name: np.zeros((0, len(seg.markers))) for seg in marker_set.segments}
     if ex is None or ex.shape[1] == 0:
         return out
-    d = np.linalg.norm(ex[:, :, None] - p[:, None], axis=-1)              # (f, n_extra, n_markers)
-    with np.errstate(invalid="ignore"):
-        dmean = np.nanmean(d, axis=0)
-        dstd = np.nanstd(d, axis=0)
-    count = (~np.isnan(d)).sum(axis=0)
-    dmed = nanmedian(d, axis=0)
+    # (n_extra, n_markers) statistics of the distance of every extra point to every marker,
+    # one extra point at a time (a trial may carry hundreds of them).
+    shape = (ex.shape[1], p.shape[1])
+    dmean, dstd, dmed = np.full(shape, np.nan), np.full(shape, np.nan), np.full(shape, np.nan)
+    count = np.zeros(shape, dtype=int)
+    for e in range(ex.shape[1]):
+        d = np.linalg.norm(ex[:, e, None] - p, axis=-1)                      # (f, n_markers)
+        with np.errstate(invalid="ignore"):
+            dmean[e], dstd[e] = np.nanmean(d, axis=0), np.nanstd(d, axis=0)
+        count[e] = (~np.isnan(d)).sum(axis=0)
+        dmed[e] = nanmedian(d, axis=0)
     seg_d = np.full((ex.shape[1], len(marker_set.segments)), np.inf)
     for a, seg in enumerate(marker_set.segments):
         sub = dmed[:, list(marker_set.segment_indices(seg.name))]
