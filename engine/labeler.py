@@ -511,18 +511,20 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
     sd, mean, _ = distance_std(lab[rows], min_count=o.segment_min_frames)
     rigid = np.where(np.isnan(sd), False, sd <= o.segment_rigid_mm)
     learned = (~np.isnan(lab[rows][..., 0])).sum(axis=0) >= o.segment_min_frames     # (n_markers,)
-    unl = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
-    if unl.size < 3:
+    unl0 = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
+    if unl0.size < 3:
         return False
+    pd, ps = _pair_distances(points, frags, unl0, o.segment_min_frames)
     changed = False
     for seg in ms.segments:
         idx = [m for m in ms.segment_indices(seg.name) if learned[m]]
         if len(idx) < 3:
             continue
-        unl = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
-        if unl.size < 3:
+        left = np.flatnonzero(frag_label[unl0] < 0)          # still unlabeled, into unl0
+        if left.size < 3:
             break
-        got = _fit_segment(points, frags, unl, idx, assign, lab, mean, sd, rigid, ms, o)
+        got = _fit_segment(points, frags, unl0[left], pd[np.ix_(left, left)], ps[np.ix_(left, left)], idx,
+                           assign, lab, mean, sd, rigid, ms, o)
         if got is None:
             continue
         for m, k in got.items():
@@ -536,24 +538,32 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
     return changed
 
 
-def _fit_segment(points, frags, unl, idx, assign, lab, mean, sd, rigid, ms, o):
-    """The unique assignment {marker: fragment} of >= 3 of a segment's markers (see _assign_segments)."""
+def _pair_distances(points, frags: Fragments, ks, min_frames):
+    """Mean and std of the distance of every pair of fragments ks over their common frames
+    (NaN / inf where they share fewer than min_frames)."""
+    start, stop = frags.start[ks], frags.stop[ks]
+    u = ks.size
+    pd = np.full((u, u), np.nan)
+    ps = np.full((u, u), np.inf)
+    lo = np.maximum(start[:, None], start[None, :])
+    hi = np.minimum(stop[:, None], stop[None, :])
+    for a, b in zip(*np.nonzero(np.triu(hi - lo >= min_frames, 1))):
+        d = np.linalg.norm(points[lo[a, b]:hi[a, b], frags.column[ks[a]]]
+                           - points[lo[a, b]:hi[a, b], frags.column[ks[b]]], axis=-1)
+        pd[a, b] = pd[b, a] = float(d.mean())
+        ps[a, b] = ps[b, a] = float(d.std())
+    return pd, ps
+
+
+def _fit_segment(points, frags, unl, pd, ps, idx, assign, lab, mean, sd, rigid, ms, o):
+    """The unique assignment {marker: fragment} of >= 3 of a segment's markers (see _assign_segments).
+
+    pd, ps : (len(unl), len(unl)) pair distances of the candidate fragments (_pair_distances)."""
     def tol(a, b):
         return o.segment_abs_mm + o.segment_sigmas * sd[a, b]
 
     start, stop = frags.start[unl], frags.stop[unl]
     u = unl.size
-    # Mean and std of the distance of every pair of unlabeled fragments over their common frames.
-    pd = np.full((u, u), np.nan)
-    ps = np.full((u, u), np.inf)
-    for a in range(u):
-        for b in range(a + 1, u):
-            lo, hi = max(start[a], start[b]), min(stop[a], stop[b])
-            if hi - lo < o.segment_min_frames:
-                continue
-            d = np.linalg.norm(points[lo:hi, frags.column[unl[a]]] - points[lo:hi, frags.column[unl[b]]], axis=-1)
-            pd[a, b] = pd[b, a] = float(d.mean())
-            ps[a, b] = ps[b, a] = float(d.std())
     # Which fragment may be which marker: the marker is not labeled in its frames, and it keeps
     # its distances to the labeled markers it is rigid with (at least one such anchor).
     fit = np.zeros((len(idx), u), dtype=bool)
