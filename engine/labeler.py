@@ -540,19 +540,14 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
 
 def _pair_distances(points, frags: Fragments, ks, min_frames):
     """Mean and std of the distance of every pair of fragments ks over their common frames
-    (NaN / inf where they share fewer than min_frames)."""
-    start, stop = frags.start[ks], frags.stop[ks]
-    u = ks.size
-    pd = np.full((u, u), np.nan)
-    ps = np.full((u, u), np.inf)
-    lo = np.maximum(start[:, None], start[None, :])
-    hi = np.minimum(stop[:, None], stop[None, :])
-    for a, b in zip(*np.nonzero(np.triu(hi - lo >= min_frames, 1))):
-        d = np.linalg.norm(points[lo[a, b]:hi[a, b], frags.column[ks[a]]]
-                           - points[lo[a, b]:hi[a, b], frags.column[ks[b]]], axis=-1)
-        pd[a, b] = pd[b, a] = float(d.mean())
-        ps[a, b] = ps[b, a] = float(d.std())
-    return pd, ps
+    (NaN / inf where they share fewer than min_frames): distance_std of the fragments as tracks."""
+    x = np.full((points.shape[0], ks.size, 3), np.nan)
+    for a, k in enumerate(ks):
+        x[frags.start[k]:frags.stop[k], a] = points[frags.start[k]:frags.stop[k], frags.column[k]]
+    sd, mean, cnt = distance_std(x, min_count=min_frames)
+    enough = cnt >= min_frames
+    np.fill_diagonal(enough, False)
+    return np.where(enough, mean, np.nan), np.where(enough, sd, np.inf)
 
 
 def _fit_segment(points, frags, unl, pd, ps, idx, assign, lab, mean, sd, rigid, ms, o):
