@@ -42,10 +42,53 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     src = np.asarray(src, dtype=float)
     dst = np.asarray(dst, dtype=float)
     src, dst = np.broadcast_arrays(src, dst)
+    batch, m = src.shape[:-2], src.shape[-2]
+    n_b = int(np.prod(batch, dtype=np.int64))
+    if weights is not None:
+        weights = np.broadcast_to(np.asarray(weights, dtype=float), batch + (m,)).reshape(n_b, m)
+    src2, dst2 = src.reshape(n_b, m, 3), dst.reshape(n_b, m, 3)
+    if n_b < _QCP_MIN_BATCH:
+        r, t, s, rms = _fit_small(src2, dst2, weights, scale, min_points, compute_rms)
+    else:
+        r, t = np.empty((n_b, 3, 3)), np.empty((n_b, 3))
+        s = np.empty(n_b)
+        rms = np.empty(n_b) if compute_rms else None
+        for i in range(0, n_b, _CHUNK):
+            sl = slice(i, min(i + _CHUNK, n_b))
+            out = _fit_soa(src2[sl], dst2[sl], None if weights is None else weights[sl], scale,
+                           min_points, compute_rms)
+            r[sl], t[sl], s[sl] = out[:3]
+            if compute_rms:
+                rms[sl] = out[3]
+    return (r.reshape(batch + (3, 3)), t.reshape(batch + (3,)), s.reshape(batch),
+            None if rms is None else rms.reshape(batch))
+
+
+def _quat_to_rot(q0, qx, qy, qz):
+    """The 9 entries (row-major) of the rotation of unit quaternions (arrays of one shape)."""
+    return (q0 * q0 + qx * qx - qy * qy - qz * qz, 2 * (qx * qy - q0 * qz), 2 * (qx * qz + q0 * qy),
+            2 * (qy * qx + q0 * qz), q0 * q0 - qx * qx + qy * qy - qz * qz, 2 * (qy * qz - q0 * qx),
+            2 * (qz * qx - q0 * qy), 2 * (qz * qy + q0 * qx), q0 * q0 - qx * qx - qy * qy + qz * qz)
+
+
+def _horn_entries(sm):
+    """The 10 distinct entries of Horn's symmetric 4x4 matrix from the 3x3 correlation S
+    (``sm[i][j]`` indexable), as a 4x4 nested list (symmetric entries shared)."""
+    (sxx, sxy, sxz), (syx, syy, syz), (szx, szy, szz) = [[sm[i][j] for j in range(3)] for i in range(3)]
+    n01, n02, n03 = syz - szy, szx - sxz, sxy - syx
+    n12, n13, n23 = sxy + syx, szx + sxz, syz + szy
+    return [[sxx + syy + szz, n01, n02, n03],
+            [n01, sxx - syy - szz, n12, n13],
+            [n02, n12, -sxx + syy - szz, n23],
+            [n03, n13, n23, -sxx - syy + szz]]
+
+
+def _fit_small(src, dst, weights, scale, min_points, compute_rms):
+    """fit_transform of (B, m, 3) point sets, B small: numpy arrays of matrices, LAPACK's eigh."""
     valid = ~(np.isnan(src).any(-1) | np.isnan(dst).any(-1))
     w = valid.astype(float)
     if weights is not None:
-        w = w * np.broadcast_to(np.asarray(weights, dtype=float), w.shape)
+        w = w * weights
     wsum = w.sum(-1)
     ok = (valid.sum(-1) >= min_points) & (wsum > 0)
     safe_w = np.where(wsum > 0, wsum, 1.0)
@@ -55,9 +98,8 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     cb = (w[..., None] * b).sum(-2) / safe_w[..., None]
     a0 = (a - ca[..., None, :]) * valid[..., None]
     b0 = (b - cb[..., None, :]) * valid[..., None]
-    # Horn's closed form: the rotation is the unit quaternion of the largest
-    # eigenvalue of a symmetric 4x4 matrix (always a proper rotation; about
-    # twice as fast as a batched 3x3 SVD).
+    # Horn's closed form: the rotation is the unit quaternion of the largest eigenvalue of a
+    # symmetric 4x4 matrix (always a proper rotation).
     sm = np.matmul(np.swapaxes(w[..., None] * a0, -1, -2), b0) / safe_w[..., None, None]   # S_ij = sum a_i b_j
     sxx, sxy, sxz = sm[..., 0, 0], sm[..., 0, 1], sm[..., 0, 2]
     syx, syy, syz = sm[..., 1, 0], sm[..., 1, 1], sm[..., 1, 2]
@@ -75,9 +117,9 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     n4[..., 3, 3] = -sxx - syy + szz
     n4 = np.where(np.isfinite(n4), n4, 0.0)
     ga = (w * (a0 * a0).sum(-1)).sum(-1) / safe_w
-    gb = (w * (b0 * b0).sum(-1)).sum(-1) / safe_w
-    q, lam = _top_eigenpair(n4, np.sqrt(np.where(np.isfinite(ga * gb), ga * gb, 0.0)))
-    q0, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    evals, evecs = np.linalg.eigh(n4)
+    q0, qx, qy, qz = evecs[..., 0, 3], evecs[..., 1, 3], evecs[..., 2, 3], evecs[..., 3, 3]
+    lam = evals[..., 3]
     r = np.empty(sm.shape)
     r[..., 0, 0] = q0 * q0 + qx * qx - qy * qy - qz * qz
     r[..., 0, 1] = 2 * (qx * qy - q0 * qz)
@@ -88,34 +130,37 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     r[..., 2, 0] = 2 * (qz * qx - q0 * qy)
     r[..., 2, 1] = 2 * (qz * qy + q0 * qx)
     r[..., 2, 2] = q0 * q0 - qx * qx - qy * qy + qz * qz
-    if scale:
-        s = lam / np.where(ga > 0, ga, 1.0)
-    else:
-        s = np.ones(wsum.shape)
+    s = lam / np.where(ga > 0, ga, 1.0) if scale else np.ones(wsum.shape)
     t = cb - s[..., None] * np.matmul(r, ca[..., None])[..., 0]
     rms = None
     if compute_rms:
         pred = s[..., None, None] * np.matmul(a, np.swapaxes(r, -1, -2)) + t[..., None, :]
         res = ((pred - b) ** 2).sum(-1)
         rms = np.sqrt((w * res).sum(-1) / safe_w)
-    nan = ~ok
-    if np.any(nan):
-        r = np.where(nan[..., None, None], np.nan, r)
-        t = np.where(nan[..., None], np.nan, t)
-        s = np.where(nan, np.nan, s)
+    return _nan_where(~ok, r, t, s, rms)
+
+
+def _nan_where(bad, r, t, s, rms):
+    if np.any(bad):
+        r = np.where(bad[..., None, None], np.nan, r)
+        t = np.where(bad[..., None], np.nan, t)
+        s = np.where(bad, np.nan, s)
         if rms is not None:
-            rms = np.where(nan, np.nan, rms)
+            rms = np.where(bad, np.nan, rms)
     return r, t, s, rms
 
 
-# Below this many matrices numpy's per-call overhead makes LAPACK's eigh the faster.
-_QCP_MIN_BATCH = 400
+# From this many fits on, the structure-of-arrays quaternion-polynomial path (_fit_soa);
+# below, numpy's per-call overhead makes arrays of matrices with LAPACK's eigh the faster.
+_QCP_MIN_BATCH = 128
+# Fits per _fit_soa call: its temporaries stay in cache (several times faster than one
+# call on 40,000 fits, whose fresh arrays are paged in on every operation).
+_CHUNK = 8192
 
 
-def _minors4(m):
-    """Entries of (B, 4, 4) matrices, and the 2x2 minors of their top two rows (s0..s5) and
-    of their bottom two rows (c0..c5, in the complementary order) for Laplace's expansion."""
-    a = [[m[:, i, j] for j in range(4)] for i in range(4)]
+def _minors(a):
+    """2x2 minors of the top two rows (s0..s5) and of the bottom two rows (c0..c5, in the
+    complementary order) of 4x4 matrices given as nested lists ``a[i][j]`` of arrays."""
     s = (a[0][0] * a[1][1] - a[1][0] * a[0][1],
          a[0][0] * a[1][2] - a[1][0] * a[0][2],
          a[0][0] * a[1][3] - a[1][0] * a[0][3],
@@ -128,91 +173,127 @@ def _minors4(m):
          a[2][1] * a[3][2] - a[3][1] * a[2][2],
          a[2][1] * a[3][3] - a[3][1] * a[2][3],
          a[2][2] * a[3][3] - a[3][2] * a[2][3])
-    return a, s, c
+    return s, c
 
 
-def _det_from_minors(s, c):
-    return s[0] * c[5] - s[1] * c[4] + s[2] * c[3] + s[3] * c[2] - s[4] * c[1] + s[5] * c[0]
+def _adjugate_rows(a):
+    """Adjugate of 4x4 matrices given as nested lists of arrays (shape (4, 4, ...)), by
+    Laplace's expansion in 2x2 minors."""
+    (s0, s1, s2, s3, s4, s5), (c0, c1, c2, c3, c4, c5) = _minors(a)
+    return np.stack([
+        a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3,
+        -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3,
+        a[3][1] * s5 - a[3][2] * s4 + a[3][3] * s3,
+        -a[2][1] * s5 + a[2][2] * s4 - a[2][3] * s3,
+        -a[1][0] * c5 + a[1][2] * c2 - a[1][3] * c1,
+        a[0][0] * c5 - a[0][2] * c2 + a[0][3] * c1,
+        -a[3][0] * s5 + a[3][2] * s2 - a[3][3] * s1,
+        a[2][0] * s5 - a[2][2] * s2 + a[2][3] * s1,
+        a[1][0] * c4 - a[1][1] * c2 + a[1][3] * c0,
+        -a[0][0] * c4 + a[0][1] * c2 - a[0][3] * c0,
+        a[3][0] * s4 - a[3][1] * s2 + a[3][3] * s0,
+        -a[2][0] * s4 + a[2][1] * s2 - a[2][3] * s0,
+        -a[1][0] * c3 + a[1][1] * c1 - a[1][2] * c0,
+        a[0][0] * c3 - a[0][1] * c1 + a[0][2] * c0,
+        -a[3][0] * s3 + a[3][1] * s1 - a[3][2] * s0,
+        a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0]).reshape((4, 4) + np.shape(a[0][0]))
 
 
-def _det4(m):
-    """Determinants of (B, 4, 4) matrices (Laplace's expansion in 2x2 minors)."""
-    _, s, c = _minors4(m)
-    return _det_from_minors(s, c)
+def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
+    """fit_transform of (B, m, 3) point sets (views welcome) in structure-of-arrays form.
 
-
-def _adjugate4(m):
-    """Adjugate of (B, 4, 4) matrices (explicit 2x2-minor expansion) and their determinants."""
-    a, (s0, s1, s2, s3, s4, s5), (c0, c1, c2, c3, c4, c5) = _minors4(m)
-    out = np.empty(m.shape)
-    out[:, 0, 0] = a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3
-    out[:, 0, 1] = -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3
-    out[:, 0, 2] = a[3][1] * s5 - a[3][2] * s4 + a[3][3] * s3
-    out[:, 0, 3] = -a[2][1] * s5 + a[2][2] * s4 - a[2][3] * s3
-    out[:, 1, 0] = -a[1][0] * c5 + a[1][2] * c2 - a[1][3] * c1
-    out[:, 1, 1] = a[0][0] * c5 - a[0][2] * c2 + a[0][3] * c1
-    out[:, 1, 2] = -a[3][0] * s5 + a[3][2] * s2 - a[3][3] * s1
-    out[:, 1, 3] = a[2][0] * s5 - a[2][2] * s2 + a[2][3] * s1
-    out[:, 2, 0] = a[1][0] * c4 - a[1][1] * c2 + a[1][3] * c0
-    out[:, 2, 1] = -a[0][0] * c4 + a[0][1] * c2 - a[0][3] * c0
-    out[:, 2, 2] = a[3][0] * s4 - a[3][1] * s2 + a[3][3] * s0
-    out[:, 2, 3] = -a[2][0] * s4 + a[2][1] * s2 - a[2][3] * s0
-    out[:, 3, 0] = -a[1][0] * c3 + a[1][1] * c1 - a[1][2] * c0
-    out[:, 3, 1] = a[0][0] * c3 - a[0][1] * c1 + a[0][2] * c0
-    out[:, 3, 2] = -a[3][0] * s3 + a[3][1] * s1 - a[3][2] * s0
-    out[:, 3, 3] = a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0
-    return out, _det_from_minors((s0, s1, s2, s3, s4, s5), (c0, c1, c2, c3, c4, c5))
-
-
-def _top_eigenpair(n4, upper):
-    """Largest eigenvalue and its unit eigenvector of traceless symmetric 4x4 matrices.
-
-    The quaternion characteristic polynomial method (Theobald 2005): Newton's
-    iteration on ``det(lambda I - N) = l^4 - tr(N^2)/2 l^2 - tr(N^3)/3 l + det N``
-    from an upper bound of the largest root (``upper``, here sqrt(Ga Gb))
-    converges to it monotonically; the eigenvector is the largest column of the
-    adjugate of ``N - lambda I``.  Where that column vanishes (a repeated
-    eigenvalue: collinear points) LAPACK's eigh decides.  About 1.4 times faster
-    than a batched eigh for these tiny matrices, from a few hundred of them
-    on (eigh below ``_QCP_MIN_BATCH``).
+    Every quantity is an array over the batch (coordinates as (3, m, B)), so each
+    operation is one numpy call for all fits. The rotation is Horn's quaternion,
+    found by the quaternion characteristic polynomial method (Theobald 2005):
+    Newton's iteration on ``det(lambda I - N) = l^4 + c2 l^2 + c1 l + c0`` from an
+    upper bound of the largest root (sqrt(Ga Gb)) converges to it monotonically;
+    the eigenvector is the largest row of the adjugate of the symmetric ``N - lambda I``.
+    Where that row vanishes (a repeated eigenvalue: collinear points) LAPACK's eigh decides.
     """
-    shape = n4.shape[:-2]
-    n = n4.reshape(-1, 4, 4)
-    if n.shape[0] < _QCP_MIN_BATCH:
-        evals, evecs = np.linalg.eigh(n)
-        return evecs[..., :, 3].reshape(shape + (4,)), evals[..., 3].reshape(shape)
-    lam = upper.reshape(-1).astype(float).copy()
-    scale = np.maximum(np.abs(n).max(axis=(1, 2)), 1e-300)
-    lam = np.maximum(lam, 0.0) * (1.0 + 1e-9) + 1e-12 * scale
-    n2 = np.matmul(n, n)
-    c2 = -0.5 * np.einsum("bii->b", n2)
-    c1 = -np.einsum("bij,bji->b", n2, n) / 3.0
-    c0 = _det4(n)
+    n_b = dst.shape[0]
+    a_in = np.ascontiguousarray(np.transpose(src, (2, 1, 0)))             # (3, m, B)
+    b_in = np.ascontiguousarray(np.transpose(dst, (2, 1, 0)))
+    valid = ~np.isnan(a_in[0] + a_in[1] + a_in[2] + b_in[0] + b_in[1] + b_in[2])     # (m, B)
+    w = valid.astype(float)
+    if weights is not None:
+        w *= weights.T
+    wsum = w.sum(0)
+    ok = (valid.sum(0) >= min_points) & (wsum > 0)
+    inv = 1.0 / np.where(wsum > 0, wsum, 1.0)
+    a = np.where(valid, a_in, 0.0)
+    b = np.where(valid, b_in, 0.0)
+    ca = np.einsum("pb,ipb->ib", w, a) * inv                                 # (3, B)
+    cb = np.einsum("pb,ipb->ib", w, b) * inv
+    a0 = a - ca[:, None]
+    b0 = b - cb[:, None]
+    wa = w * a0
+    sm = np.einsum("ipb,jpb->ijb", wa, b0) * inv                             # (3, 3, B): S_ij
+    sm = np.where(np.isfinite(sm), sm, 0.0)
+    ga = np.einsum("ipb,ipb->b", wa, a0) * inv
+    gb = np.einsum("pb,ipb,ipb->b", w, b0, b0) * inv
+    nn = _horn_entries(sm)
+    diag = [nn[i][i] for i in range(4)]
+    off = [nn[0][1], nn[0][2], nn[0][3], nn[1][2], nn[1][3], nn[2][3]]
+    c2 = -0.5 * (sum(d * d for d in diag) + 2.0 * sum(o * o for o in off))   # -tr(N^2)/2
+    c1 = -8.0 * (sm[0, 0] * (sm[1, 1] * sm[2, 2] - sm[1, 2] * sm[2, 1])
+                 - sm[0, 1] * (sm[1, 0] * sm[2, 2] - sm[1, 2] * sm[2, 0])
+                 + sm[0, 2] * (sm[1, 0] * sm[2, 1] - sm[1, 1] * sm[2, 0]))     # -tr(N^3)/3
+    s_, c_ = _minors(nn)
+    c0 = s_[0] * c_[5] - s_[1] * c_[4] + s_[2] * c_[3] + s_[3] * c_[2] - s_[4] * c_[1] + s_[5] * c_[0]
+    scale_n = np.maximum(np.abs(np.stack(diag + off)).max(0), 1e-300)
+    gg = ga * gb
+    lam = np.sqrt(np.where(np.isfinite(gg) & (gg > 0), gg, 0.0)) * (1.0 + 1e-9) + 1e-12 * scale_n
+    # Newton's steps, on the fits still moving only once they are a minority.
+    idx = None
+    la, c2a, c1a, c0a, tol = lam, c2, c1, c0, 1e-13 * scale_n
     for _ in range(60):
-        l2 = lam * lam
-        p = l2 * l2 + c2 * l2 + c1 * lam + c0
-        dp = 4.0 * l2 * lam + 2.0 * c2 * lam + c1
+        l2 = la * la
+        p = (l2 + c2a) * l2 + c1a * la + c0a
+        dp = (4.0 * l2 + 2.0 * c2a) * la + c1a
         with np.errstate(divide="ignore", invalid="ignore"):
             step = np.where(dp > 0, p / dp, 0.0)
         step = np.where(np.isfinite(step), step, 0.0)
-        lam = lam - step
-        if not (np.abs(step) > 1e-13 * scale).any():
+        la = la - step
+        if idx is None:
+            lam = la
+        else:
+            lam[idx] = la
+        moving = np.abs(step) > tol
+        n_moving = int(np.count_nonzero(moving))
+        if n_moving == 0:
             break
-    m = n - lam[:, None, None] * np.eye(4)
-    adj, _ = _adjugate4(m)                     # symmetric: rows are its columns
-    norm = np.linalg.norm(adj, axis=2)
-    best = np.argmax(norm, axis=1)
-    top = norm[np.arange(n.shape[0]), best]
-    q = adj[np.arange(n.shape[0]), best] / np.maximum(top, 1e-300)[:, None]
+        if n_moving < 0.5 * la.size:
+            sel = np.flatnonzero(moving)
+            if idx is None:
+                lam = lam.copy()
+                idx = sel
+            else:
+                idx = idx[sel]
+            la, c2a, c1a, c0a, tol = la[sel], c2a[sel], c1a[sel], c0a[sel], tol[sel]
+    adj = _adjugate_rows([[nn[i][j] - lam if i == j else nn[i][j] for j in range(4)] for i in range(4)])
+    norm = np.sqrt((adj * adj).sum(1))                                       # (4, B)
+    best = np.argmax(norm, axis=0)
+    top = np.take_along_axis(norm, best[None], 0)[0]
+    q = np.take_along_axis(adj, best[None, None], 0)[0] / np.maximum(top, 1e-300)   # (4, B)
     # Rayleigh quotient: the eigenvalue to (nearly) machine precision even where Newton
     # crept (two close roots).
-    lam = np.einsum("bi,bij,bj->b", q, n, q)
-    weak = ~(top > 1e-8 * scale ** 3)
+    lam = sum(d * q[i] * q[i] for i, d in enumerate(diag)) + 2.0 * sum(
+        nn[i][j] * q[i] * q[j] for i in range(4) for j in range(i + 1, 4))
+    weak = ~(top > 1e-8 * scale_n ** 3)
     if weak.any():
-        evals, evecs = np.linalg.eigh(n[weak])
-        q[weak] = evecs[..., :, 3]
-        lam[weak] = evals[..., 3]
-    return q.reshape(shape + (4,)), lam.reshape(shape)
+        wi = np.flatnonzero(weak)
+        n4 = np.stack([np.stack([nn[i][j][wi] for j in range(4)], -1) for i in range(4)], -2)
+        evals, evecs = np.linalg.eigh(n4)
+        q[:, wi] = evecs[..., :, 3].T
+        lam[wi] = evals[..., 3]
+    r3 = np.stack(_quat_to_rot(*q)).reshape(3, 3, n_b)
+    s = lam / np.where(ga > 0, ga, 1.0) if scale else np.ones(n_b)
+    t = cb - s * np.einsum("ijb,jb->ib", r3, ca)
+    rms = None
+    if compute_rms:
+        pred = s * np.einsum("ijb,jpb->ipb", r3, a) + t[:, None]
+        rms = np.sqrt(np.einsum("pb,pb->b", w, ((pred - b) ** 2).sum(0)) * inv)
+    return _nan_where(~ok, np.moveaxis(r3, -1, 0), t.T, s, rms)
 
 
 def apply_transform(r: np.ndarray, t: np.ndarray, s, points: np.ndarray) -> np.ndarray:
