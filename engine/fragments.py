@@ -227,24 +227,31 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
             continue
         pred = np.full((len(cands), 3), np.nan)
         tol = np.full(len(cands), gate_mm)
+        # The partners at the end of each candidate and where they are now: one batched fit.
+        src = np.full((len(cands), n_partners, 3), np.nan)
+        dst = np.full((len(cands), n_partners, 3), np.nan)
+        fit_rows = []
         for i, tr in enumerate(cands):
             k = dormant[tr]
             t0 = frags.stop[k] - 1
-            pk, _, sdm = partners[k]
-            a, b = [], []
-            for q in pk:
-                xa = p[t0, frags.column[q]]
+            n_ok = 0
+            for q in partners[k][0]:
                 xb = pos_of_track(int(frag_track[q]), t1)
                 if xb is not None:
-                    a.append(xa)
-                    b.append(xb)
-            if len(a) < 3:
-                continue
-            r, t, s, rms = fit_transform(np.array(a), np.array(b))
-            if np.isnan(rms):
-                continue
-            pred[i] = apply_transform(r, t, s, p[t0, frags.column[k]][None])[0]
-            tol[i] = gate_mm + 2.0 * float(rms) + sdm
+                    src[i, n_ok] = p[t0, frags.column[q]]
+                    dst[i, n_ok] = xb
+                    n_ok += 1
+            if n_ok >= 3:
+                fit_rows.append(i)
+        if fit_rows:
+            rows_f = np.array(fit_rows)
+            r, t, s, rms = fit_transform(src[rows_f], dst[rows_f])
+            for j, i in enumerate(fit_rows):
+                if np.isnan(rms[j]):
+                    continue
+                k = dormant[cands[i]]
+                pred[i] = apply_transform(r[j], t[j], s[j], p[frags.stop[k] - 1, frags.column[k]][None])[0]
+                tol[i] = gate_mm + 2.0 * float(rms[j]) + partners[k][2]
         newpos = np.array([p[t1, frags.column[g]] for g in new])
         cost = np.linalg.norm(newpos[:, None] - pred[None], axis=-1)
         cost = np.where(np.isnan(cost) | (cost > tol[None]), 1e9, cost)
@@ -379,27 +386,22 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         if cand.size < 3:
             continue
         ro = np.flatnonzero(seen[:, o])
-        dd = np.linalg.norm(q[ro][:, cand] - q[ro, o][:, None], axis=-1)    # (frames with o, cand)
-        with np.errstate(invalid="ignore"):
-            mu = np.nanmean(dd, axis=0)
+        # The mean distance over the sampled frames where both are seen (what st holds).
+        mu = mean_d[o, cand]
         # Only candidates with a near-equal mean distance can match: sort and compare neighbours.
         # Near, not equal: the means are over each candidate's own frames (fragments), and
         # some exports scale a frame's axes from frame to frame (by a few mm).
         order = np.argsort(mu)
-        groups, cur = [], [order[0]]
-        for a, b in zip(order[:-1], order[1:]):
-            if mu[b] - mu[a] < 3.0 and mu[b] > 20.0:
-                cur.append(b)
-            else:
-                if len(cur) >= 3:
-                    groups.append(cur)
-                cur = [b]
-        if len(cur) >= 3:
-            groups.append(cur)
+        ms_ = mu[order]
+        # Runs of neighbours linked by a near-equal mean (link i joins order[i] and order[i+1]).
+        link = np.concatenate([[False], (np.diff(ms_) < 3.0) & (ms_[1:] > 20.0), [False]])
+        edge = np.diff(link.astype(np.int8))
+        groups = [order[a:b + 1] for a, b in zip(np.flatnonzero(edge == 1), np.flatnonzero(edge == -1))
+                  if b - a >= 2]
         for g in groups:
             if len(g) > 12:
                 continue          # a long chain of near-equal means: surface points, not axes
-            sub = dd[:, g]
+            sub = np.linalg.norm(q[ro][:, cand[g]] - q[ro, o][:, None], axis=-1)   # (frames with o, g)
             with np.errstate(invalid="ignore"):
                 diff = sub[:, :, None] - sub[:, None, :]
                 same = (np.nanstd(diff, axis=0) < strict_mm) & (np.abs(np.nanmean(diff, axis=0)) < 0.1)

@@ -448,15 +448,14 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
         valid = np.isfinite(d)
         dc = np.where(valid, np.minimum(d, cap[None]), 0.0)
         taken_s = assign[sm.f[ui]] >= 0                                           # (Nu, n_markers)
-        mask = np.zeros(sm.fid.size, dtype=bool)
-        mask[ui] = True
-        full_d = np.zeros((sm.fid.size, n_markers))
-        full_v = np.zeros((sm.fid.size, n_markers), dtype=np.int64)
-        full_t = np.zeros((sm.fid.size, n_markers), dtype=np.int64)
-        full_d[ui], full_v[ui], full_t[ui] = dc, valid, taken_s
-        tot = sm.reduce_sum(full_d, mask[:, None])
-        cnt = sm.reduce_sum(full_v, mask[:, None])
-        conflict = sm.reduce_sum(full_t, mask[:, None]) > 0
+        # Per-fragment sums over the unlabeled samples (grouped by fragment, as all samples are).
+        fu, su = np.unique(sm.fid[ui], return_index=True)
+        tot = np.zeros((frags.n, n_markers))
+        cnt = np.zeros((frags.n, n_markers), dtype=np.int64)
+        conflict = np.zeros((frags.n, n_markers), dtype=bool)
+        tot[fu] = np.add.reduceat(dc, su, axis=0)
+        cnt[fu] = np.add.reduceat(valid.astype(np.int64), su, axis=0)
+        conflict[fu] = np.logical_or.reduceat(taken_s, su, axis=0)
         with np.errstate(invalid="ignore", divide="ignore"):
             mean_d = np.where(cnt > 0, tot / np.maximum(cnt, 1), np.inf)
         ok = (cnt >= need[:, None]) & (mean_d <= gate[None]) & ~conflict & (frag_label < 0)[:, None]
