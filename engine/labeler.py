@@ -502,6 +502,9 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
     ms = template.marker_set
     n_frames = points.shape[0]
     n_markers = ms.n_markers
+    unl0 = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
+    if unl0.size < 3:
+        return False
     assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
     lab = _gather(points, assign)
     rows = np.flatnonzero((assign >= 0).sum(axis=1) >= 3)
@@ -510,9 +513,6 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
     sd, mean, _ = distance_std(lab[rows], min_count=o.segment_min_frames)
     rigid = np.where(np.isnan(sd), False, sd <= o.segment_rigid_mm)
     learned = (~np.isnan(lab[rows][..., 0])).sum(axis=0) >= o.segment_min_frames     # (n_markers,)
-    unl0 = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
-    if unl0.size < 3:
-        return False
     pd, ps = _pair_distances(points, frags, unl0, o.segment_min_frames)
     changed = False
     for seg in ms.segments:

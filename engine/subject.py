@@ -118,24 +118,35 @@ def _select_partners_all(cands, ev, n_partners):
 
 
 @quiet_nan
-def _spare_positions(q, partner_shape, partners, spares, *, min_frames, max_spread_mm):
-    """Spares' mean positions in the frame of a partner shape, and the spares kept.
+def _spare_positions(q, items, *, min_frames, max_spread_mm):
+    """Spares' mean positions in the frames of partner shapes, and the spares kept.
 
-    q : (f, n, 3); partner_shape : (n_p, 3) the partners' local positions.
+    q : (f, n, 3); items : list of (partner_shape (n_p, 3) the partners' local
+    positions, partners (n_p,) int, spares list of int).
     A spare is kept when seen in *min_frames* frames with three or more
     partners, spreading at most *max_spread_mm* (rms) about its mean.
-    Returns (kept spares (s,) int, their local positions (s, 3)).
+    Returns, per item, (kept spares (s,) int, their local positions (s, 3)).
+    All items with as many partners and spares are fitted in one batch.
     """
-    if not spares:
-        return np.zeros(0, dtype=int), np.zeros((0, 3))
-    x = q[:, partners]
-    r, t, _, _ = fit_transform(np.broadcast_to(partner_shape, x.shape), x, compute_rms=False)
-    loc = np.einsum("fji,fkj->fki", r, q[:, spares] - t[:, None, :])          # (f, s, 3)
-    seen = ~np.isnan(loc[..., 0])
-    mean = np.nanmean(loc, axis=0)
-    spread = np.sqrt(np.nanmean(((loc - mean) ** 2).sum(-1), axis=0))
-    ok = (seen.sum(0) >= min_frames) & (spread <= max_spread_mm)
-    return np.asarray(spares, dtype=int)[ok], mean[ok]
+    out = [(np.zeros(0, dtype=int), np.zeros((0, 3)))] * len(items)
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, (_, pk, spares) in enumerate(items):
+        if spares:
+            groups.setdefault((len(pk), len(spares)), []).append(i)
+    for members in groups.values():
+        shapes = np.stack([items[i][0] for i in members])                     # (G, n_p, 3)
+        pks = np.array([items[i][1] for i in members], dtype=int)             # (G, n_p)
+        sps = np.array([items[i][2] for i in members], dtype=int)             # (G, n_s)
+        x = q[:, pks]                                                          # (f, G, n_p, 3)
+        r, t, _, _ = fit_transform(np.broadcast_to(shapes, x.shape), x, compute_rms=False)
+        loc = np.einsum("fgji,fgkj->fgki", r, q[:, sps] - t[:, :, None, :])    # (f, G, n_s, 3)
+        seen = ~np.isnan(loc[..., 0])
+        mean = np.nanmean(loc, axis=0)                                         # (G, n_s, 3)
+        spread = np.sqrt(np.nanmean(((loc - mean) ** 2).sum(-1), axis=0))     # (G, n_s)
+        ok = (seen.sum(0) >= min_frames) & (spread <= max_spread_mm)
+        for g, i in enumerate(members):
+            out[i] = (sps[g][ok[g]], mean[g][ok[g]])
+    return out
 
 
 @quiet_nan
@@ -265,6 +276,16 @@ class SubjectModel:
         with_sets = [k for k in range(n) if picked.get(k) is not None]
         shapes = dict(zip(with_sets, _procrustes_means(q, [np.concatenate([[k], picked[k]]) for k in with_sets])))
         weights = []
+        spare_items = {}
+        for k in with_sets:
+            shape = shapes[k]
+            keep = ~np.isnan(shape[:, 0])
+            if keep[0] and keep[1:].sum() >= 3:
+                pk = picked[k][keep[1:]]
+                spares = [int(j) for j in goods[k][:n_candidates] if j != k and j not in pk][:n_spares]
+                spare_items[k] = (shape[keep][1:], pk, spares)
+        spare_out = dict(zip(spare_items, _spare_positions(q, list(spare_items.values()), min_frames=min_frames,
+                                                           max_spread_mm=spare_spread_mm)))
         for k in range(n):
             good = goods[k]
             chosen = picked.get(k)
@@ -280,17 +301,15 @@ class SubjectModel:
                 local.append(np.zeros((0, 3)))
                 weights.append(np.zeros(0))
                 continue
-            shape = shapes[k]
-            keep = ~np.isnan(shape[:, 0])
-            if not keep[0] or keep[1:].sum() < 3:
+            if k not in spare_items:
                 partners.append(np.zeros(0, dtype=int))
                 local.append(np.zeros((0, 3)))
                 weights.append(np.zeros(0))
                 continue
-            pk = chosen[keep[1:]]
-            spares = [int(j) for j in good[:n_candidates] if j != k and j not in pk][:n_spares]
-            sp, sp_local = _spare_positions(q, shape[keep][1:], pk, spares, min_frames=min_frames,
-                                            max_spread_mm=spare_spread_mm)
+            shape = shapes[k]
+            keep = ~np.isnan(shape[:, 0])
+            pk = spare_items[k][1]
+            sp, sp_local = spare_out[k]
             partners.append(np.concatenate([pk, sp]).astype(int))
             local.append(np.vstack([shape[keep], sp_local]))
             weights.append(np.concatenate([np.ones(len(pk)), np.full(len(sp), spare_weight)]))
