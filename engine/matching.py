@@ -36,7 +36,6 @@ from operator import itemgetter
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ._util import nanmedian, quiet_nan
 
@@ -382,20 +381,19 @@ class _Matcher:
         ok = ~np.isnan(bm[:, 0])
         pred = apply_transform(r, t, s, bm[ok])          # (H, n_s, k, 3)
         sig0 = np.maximum(np.linalg.norm(self.t.body_std_mm[ok], axis=1), 40.0)
-        # Distance of every predicted point to the nearest track in its frame (a k-d tree
-        # per sample frame); inf where the frame has no point, NaN where no prediction.
+        # Distance of every predicted point to the nearest track in its frame (all pairs of a
+        # frame at once: a few thousand predictions against a few dozen tracks); inf where the
+        # frame has no point, NaN where no prediction.
         dmin = np.full(pred.shape[:3], np.nan)
         for f in range(self.x.shape[0]):
             xf = self.x[f]
             xf = xf[~np.isnan(xf).any(axis=1)]
-            q = pred[:, f].reshape(-1, 3)
-            good = ~np.isnan(q).any(axis=1)
-            d = np.full(q.shape[0], np.nan)
+            q = pred[:, f]                                                   # (H, k, 3)
             if xf.shape[0]:
-                d[good] = cKDTree(xf).query(q[good])[0]
+                d2 = ((q * q).sum(-1)[..., None] + (xf * xf).sum(-1) - 2.0 * (q @ xf.T))
+                dmin[:, f] = np.sqrt(np.maximum(d2.min(axis=-1), 0.0))       # NaN stays NaN
             else:
-                d[good] = np.inf
-            dmin[:, f] = d.reshape(pred.shape[0], -1)
+                dmin[:, f] = np.where(np.isnan(q[..., 0]), np.nan, np.inf)
         z2 = np.minimum((dmin / (sig0[None, None] * s[:, :, None])) ** 2, 25.0)
         with np.errstate(invalid="ignore"):
             out = np.nanmean(_rho(z2).reshape(pred.shape[0], -1), axis=1)
