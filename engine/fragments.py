@@ -173,10 +173,15 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
         if cols_alive.size < 3:
             continue
         seg = p[lo:t0 + 1]
-        d = np.linalg.norm(seg[:, cols_alive] - seg[:, [frags.column[k]]], axis=-1)
-        with np.errstate(invalid="ignore"):
-            sd = np.nanstd(d, axis=0)
-            cnt = (~np.isnan(d)).sum(0)
+        diff = seg[:, cols_alive] - seg[:, [frags.column[k]]]
+        d = np.sqrt(np.einsum("fci,fci->fc", diff, diff))
+        # nanstd by hand (a few hundred calls: numpy's costs several times more).
+        seen_d = ~np.isnan(d)
+        cnt = seen_d.sum(0)
+        d0 = np.where(seen_d, d, 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mu = d0.sum(0) / cnt
+            sd = np.sqrt(np.where(seen_d, (d0 - mu) ** 2, 0.0).sum(0) / cnt)
         sd = np.where(cnt >= min(3, t0 - lo + 1), sd, np.inf)
         order = np.argsort(sd)[:n_partners]
         order = order[sd[order] <= max(partner_std_mm, np.sort(sd)[min(2, sd.size - 1)])]
@@ -401,10 +406,22 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         for g in groups:
             if len(g) > 12:
                 continue          # a long chain of near-equal means: surface points, not axes
+            # Equal distances need frames in common: a member must share sampled frames with
+            # two others (fragments of one marker, one after the other, never do).
+            co = st.count_[np.ix_(cand[g], cand[g])] > 0
+            np.fill_diagonal(co, False)
+            if not (co.sum(1) >= 2).any():
+                continue
             sub = np.linalg.norm(q[ro][:, cand[g]] - q[ro, o][:, None], axis=-1)   # (frames with o, g)
-            with np.errstate(invalid="ignore"):
+            with np.errstate(invalid="ignore", divide="ignore"):
                 diff = sub[:, :, None] - sub[:, None, :]
-                same = (np.nanstd(diff, axis=0) < strict_mm) & (np.abs(np.nanmean(diff, axis=0)) < 0.1)
+                # nanmean and nanstd of the differences over the frames, by hand (faster).
+                ok_d = ~np.isnan(diff)
+                n_d = ok_d.sum(0)
+                diff = np.where(ok_d, diff, 0.0)
+                mu_d = diff.sum(0) / n_d
+                sd_d = np.sqrt(np.where(ok_d, (diff - mu_d) ** 2, 0.0).sum(0) / n_d)
+                same = (sd_d < strict_mm) & (np.abs(mu_d) < 0.1)
             np.fill_diagonal(same, True)
             members = np.flatnonzero(same.sum(1) >= 3)
             if members.size >= 3:
