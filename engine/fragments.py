@@ -44,7 +44,19 @@ def remove_duplicates(points_mm: np.ndarray, *, tol_mm: float = 0.5) -> tuple[np
     n_removed : int
     """
     p = np.array(points_mm, dtype=float, copy=True)
-    f, c = np.nonzero(~np.isnan(p[..., 0]))
+    if p.ndim != 3 or p.shape[1] < 2:
+        return p, 0
+    # Two points can only coincide in a frame where two of them share one key computed from
+    # their rounded coordinates (equal points give equal keys; unequal ones rarely do): the full
+    # comparison is made in those frames only (a sort of the keys per frame finds them).
+    g = np.round(p / tol_mm)
+    key = np.sort(g[..., 0] * 1e10 + g[..., 1] * 1e5 + g[..., 2], axis=1)      # NaN last
+    cand = np.flatnonzero((key[:, 1:] == key[:, :-1]).any(axis=1))
+    if cand.size == 0:
+        return p, 0
+    sub = np.zeros((p.shape[0],), dtype=bool)
+    sub[cand] = True
+    f, c = np.nonzero(~np.isnan(p[..., 0]) & sub[:, None])
     if f.size == 0:
         return p, 0
     q = np.round(p[f, c] / tol_mm).astype(np.int64)
