@@ -558,18 +558,24 @@ class _Matcher:
         rest = np.concatenate([np.cumsum(step_min[::-1])[::-1], [0.0]])
         rest = np.where(np.isfinite(rest), rest, 0.0)
 
+        reals = [t >= 0 for t in opts_t]
+        pair_ok: dict = {}          # (level, marker, track) -> options of the level compatible with it
+
+        def compatible(k, i2, j2):
+            key = (k, i2, j2)
+            v = pair_ok.get(key)
+            if v is None:
+                t = opts_t[k]
+                v = ~reals[k] | (allowed[(order[k], i2)][np.maximum(t, 0), j2] & (t != j2))
+                pair_ok[key] = v
+            return v
+
         def valid(k, prefix, n_missing):
             """Option indices at level k compatible with the prefix, in cost order."""
-            t = opts_t[k]
-            ok = np.ones(t.size, dtype=bool)
-            i = order[k]
-            real = t >= 0
-            tr = np.maximum(t, 0)
+            ok = reals[k].copy() if n_missing >= allow_missing else np.ones(opts_t[k].size, dtype=bool)
             for i2, j2 in base + prefix:
                 if j2 >= 0:
-                    ok &= ~real | (allowed[(i, i2)][tr, j2] & (t != j2))
-            if n_missing >= allow_missing:
-                ok &= real
+                    ok &= compatible(k, i2, j2)
             return np.flatnonzero(ok)
 
         out = []
