@@ -419,9 +419,13 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     reject = np.maximum(o.reject_mm, 4 * err + 20)
     cap = 3 * gate
     need = np.maximum(1, np.maximum(np.minimum(3, frags.length), (0.3 * frags.length).astype(int)))
+    lab_prev = pred = None
     for it in range(o.max_iter):
         assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
-        pred = model.predict(_gather(points, assign))
+        lab_now = _gather(points, assign)
+        # Only predictions whose partners changed since the last round are made again.
+        pred = model.predict(lab_now) if pred is None else model.predict_update(lab_now, lab_prev, pred)
+        lab_prev = lab_now
         if last is not None:
             last.update(assign=assign, pred=pred, model=model)
         changed = False

@@ -371,6 +371,55 @@ class SubjectModel:
             out[:, members] = pred
         return out[0] if single else out
 
+    @quiet_nan
+    def predict_update(self, points_mm: np.ndarray, before_mm: np.ndarray, pred_before: np.ndarray) -> np.ndarray:
+        """:meth:`predict` of *points_mm*, given its prediction *pred_before* of *before_mm*.
+
+        A marker's prediction in a frame depends only on its partners' positions
+        in that frame: it is computed again only where one of them changed
+        (a fragment labeled or unlabeled since), and copied elsewhere.
+
+        Parameters
+        ----------
+        points_mm, before_mm, pred_before : ndarray of shape (n_frames, n_markers, 3)
+            NaN = missing; *pred_before* is ``predict(before_mm)``.
+
+        Returns
+        -------
+        ndarray of shape (n_frames, n_markers, 3)
+        """
+        p = np.asarray(points_mm, dtype=float)
+        b = np.asarray(before_mm, dtype=float)
+        if p.shape != b.shape or p.shape != np.shape(pred_before) or p.ndim != 3:
+            raise ValueError(f"points_mm, before_mm, pred_before: expected one shape (n_frames, "
+                             f"{self.n_markers}, 3), got {p.shape}, {b.shape}, {np.shape(pred_before)}")
+        same = ((p == b) | (np.isnan(p) & np.isnan(b))).all(axis=-1)       # (f, n)
+        out = np.array(pred_before, dtype=float, copy=True)
+        if same.all():
+            return out
+        groups: dict[int, list[int]] = {}
+        for k in range(self.n_markers):
+            if len(self.partners[k]) >= 3:
+                groups.setdefault(len(self.partners[k]), []).append(k)
+        changed = ~same
+        for members in groups.values():
+            idx = np.array([self.partners[k] for k in members])              # (G, n_p)
+            f, g = np.nonzero(changed[:, idx].any(axis=-1))                   # frames x members to redo
+            if f.size == 0:
+                continue
+            local = np.stack([self.local_mm[k] for k in members])[g]          # (N, 1 + n_p, 3)
+            w = np.stack([self.weights[k] for k in members])[g]               # (N, n_p)
+            x = p[f[:, None], idx[g]]                                         # (N, n_p, 3)
+            if (w == 1.0).all():
+                wf = None
+            else:
+                prim = w >= 1.0
+                n_prim = (prim & ~np.isnan(x[..., 0])).sum(-1)
+                wf = np.where(prim, 1.0, np.where(n_prim[:, None] >= 3, 0.0, w))
+            r, t, _, _ = fit_transform(local[:, 1:], x, compute_rms=False, weights=wf)
+            out[f, np.asarray(members)[g]] = np.einsum("nij,nj->ni", r, local[:, 0]) + t
+        return out
+
     def to_dict(self) -> dict:
         return {"n_markers": self.n_markers,
                 "partners": [pk.tolist() for pk in self.partners],

@@ -411,6 +411,31 @@ def test_subject_model_spares_stand_in_for_a_hidden_partner(rom_model):
         assert np.median(err) < 6.0, (name, np.median(err))
 
 
+def test_subject_model_predict_update_equals_a_full_prediction(rom_model):
+    # predict_update redoes only the predictions whose partners moved, appeared or vanished:
+    # the result must be predict()'s, everywhere (spares included: partners hidden to two).
+    tr, p, model = rom_model
+    rng = np.random.default_rng(3)
+    before = p.copy()
+    before[rng.random(before.shape[:2]) < 0.2] = np.nan
+    now = before.copy()
+    flip = rng.random(now.shape[:2]) < 0.05
+    now[flip] = np.where(np.isnan(before[flip]), p[flip], np.nan)        # samples labeled / unlabeled
+    now[10:20, CMU.index("LKNE")] += 40.0                                 # a partner moved
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        pred_before = model.predict(before)
+        got = model.predict_update(now, before, pred_before)
+        want = model.predict(now)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got[~np.isnan(want)], want[~np.isnan(want)], atol=1e-8)
+    assert not np.allclose(np.nan_to_num(pred_before), np.nan_to_num(want))   # something did change
+    # nothing changed: the old prediction comes back as it was
+    np.testing.assert_array_equal(model.predict_update(before, before, pred_before), pred_before)
+    with pytest.raises(ValueError, match="expected one shape"):
+        model.predict_update(now[:5], before, pred_before)
+
+
 def test_subject_model_fallback_and_small_input():
     tr = generate_trial(marker_set="cmu41", motion="static", duration_s=1, rate_hz=30.0, noise_mm=0.5)
     p = tr.points_mm[:, :9].copy()          # head and thorax markers only
