@@ -415,16 +415,23 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         edge = np.diff(link.astype(np.int8))
         groups = [order[a:b + 1] for a, b in zip(np.flatnonzero(edge == 1), np.flatnonzero(edge == -1))
                   if b - a >= 2]
+        # Equal distances need frames in common: a member must share sampled frames with two
+        # others (fragments of one marker, one after the other, never do).
+        kept = []
         for g in groups:
             if len(g) > 12:
                 continue          # a long chain of near-equal means: surface points, not axes
-            # Equal distances need frames in common: a member must share sampled frames with
-            # two others (fragments of one marker, one after the other, never do).
             co = st.count_[np.ix_(cand[g], cand[g])] > 0
             np.fill_diagonal(co, False)
-            if not (co.sum(1) >= 2).any():
-                continue
-            sub = np.linalg.norm(q[ro][:, cand[g]] - q[ro, o][:, None], axis=-1)   # (frames with o, g)
+            if (co.sum(1) >= 2).any():
+                kept.append(g)
+        if kept:
+            # Distances from o to the candidates of these groups, over the frames with o.
+            used = np.unique(np.concatenate(kept))
+            dd = np.full((ro.size, cand.size), np.nan)
+            dd[:, used] = np.linalg.norm(q[np.ix_(ro, cand[used])] - q[ro, o][:, None], axis=-1)
+        for g in kept:
+            sub = dd[:, g]
             with np.errstate(invalid="ignore", divide="ignore"):
                 diff = sub[:, :, None] - sub[:, None, :]
                 # nanmean and nanstd of the differences over the frames, by hand (faster).
@@ -443,7 +450,7 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
                 # common point, in every frame): the common point is the computed frame's
                 # origin. Some exports scale a frame's axes from frame to frame, so the test
                 # is per frame, not on mean distances.
-                qe = q[ro][:, ends]
+                qe = q[np.ix_(ro, ends)]
                 radius = np.nanmean(sub[:, members], axis=1)                        # (f,)
                 pair = np.linalg.norm(qe[:, :, None] - qe[:, None], axis=-1)         # (f, k, k)
                 with np.errstate(invalid="ignore"):

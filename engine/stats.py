@@ -67,6 +67,7 @@ class DistanceStats:
         self._shift = np.full((n, n), np.nan)
         self._s1 = np.zeros((n, n))
         self._s2 = np.zeros((n, n))
+        self._shift_full = False      # every pair has its shift
 
     def update(self, points_mm: np.ndarray) -> "DistanceStats":
         """Add frames.
@@ -91,6 +92,20 @@ class DistanceStats:
             # frame are computed and added (the dense (frames, n, n, 3) arrays below would
             # cost tens of times more).
             for f in np.flatnonzero(n_seen):
+                if n_seen[f] == n:
+                    # Every track present (hundreds of computed points in every frame): whole
+                    # matrices, no fancy indexing (the same sums, three times faster).
+                    d = cdist(p[f], p[f])
+                    if not self._shift_full:
+                        fresh = np.isnan(self._shift)
+                        self._shift[fresh] = d[fresh]
+                        self._shift_full = True
+                    d -= self._shift
+                    self._s1 += d
+                    d *= d
+                    self._s2 += d
+                    self.count_ += 1
+                    continue
                 v = np.flatnonzero(seen[f])
                 d = cdist(p[f, v], p[f, v])
                 ix = np.ix_(v, v)
