@@ -430,19 +430,32 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
             used = np.unique(np.concatenate(kept))
             dd = np.full((ro.size, cand.size), np.nan)
             dd[:, used] = np.linalg.norm(q[np.ix_(ro, cand[used])] - q[ro, o][:, None], axis=-1)
-        for g in kept:
+            # Per group, the nanmean and nanstd over the frames of every member's distance
+            # minus every other's: the groups of one size at once, in batches of about a
+            # million differences.
+            n_same = [None] * len(kept)
+            by_size: dict[int, list[int]] = {}
+            for gi, g in enumerate(kept):
+                by_size.setdefault(len(g), []).append(gi)
+            for width, gis in by_size.items():
+                gidx = np.array([kept[gi] for gi in gis])                              # (G, L)
+                step = max(1, 1_000_000 // max(ro.size * width * width, 1))
+                for b0 in range(0, len(gis), step):
+                    sub_all = dd[:, gidx[b0:b0 + step]]                                 # (f, G, L)
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        diff = sub_all[:, :, :, None] - sub_all[:, :, None, :]         # (f, G, L, L)
+                        ok_d = ~np.isnan(diff)
+                        n_d = ok_d.sum(0)
+                        diff = np.where(ok_d, diff, 0.0)
+                        mu_d = diff.sum(0) / n_d
+                        sd_d = np.sqrt(np.where(ok_d, (diff - mu_d) ** 2, 0.0).sum(0) / n_d)
+                        same_b = (sd_d < strict_mm) & (np.abs(mu_d) < 0.1)            # (G, L, L)
+                    same_b[:, np.arange(width), np.arange(width)] = True
+                    for j, gi in enumerate(gis[b0:b0 + step]):
+                        n_same[gi] = same_b[j].sum(1)
+        for gi, g in enumerate(kept):
             sub = dd[:, g]
-            with np.errstate(invalid="ignore", divide="ignore"):
-                diff = sub[:, :, None] - sub[:, None, :]
-                # nanmean and nanstd of the differences over the frames, by hand (faster).
-                ok_d = ~np.isnan(diff)
-                n_d = ok_d.sum(0)
-                diff = np.where(ok_d, diff, 0.0)
-                mu_d = diff.sum(0) / n_d
-                sd_d = np.sqrt(np.where(ok_d, (diff - mu_d) ** 2, 0.0).sum(0) / n_d)
-                same = (sd_d < strict_mm) & (np.abs(mu_d) < 0.1)
-            np.fill_diagonal(same, True)
-            members = np.flatnonzero(same.sum(1) >= 3)
+            members = np.flatnonzero(n_same[gi] >= 3)
             if members.size >= 3:
                 ends = cand[np.array(g)[members]]
                 flagged[ends] = True
