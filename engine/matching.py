@@ -293,6 +293,7 @@ class _Matcher:
         self.variable = np.array([m in set(self.ms.variable) for m in self.ms.markers])
         self._kdtrees = {}
         self._cache = {}
+        self._frames_cache = {}       # (segment, its markers' tracks, scale) -> segment_frames
         self.mirror_ref = {}          # segment name -> {template index: track} of its mirror image
         self.shape_weight = opts.shape_weight
         self.scale0 = None
@@ -301,9 +302,18 @@ class _Matcher:
 
     # ---- poses of labeled segments -----------------------------------------
     def segment_frames(self, seg_name, marker_track, scale):
-        """Per-sample-frame similarity pose (r, t, s) of a labeled segment, or None."""
-        sm = self.t.segments[seg_name]
+        """Per-sample-frame similarity pose (r, t, s) of a labeled segment, or None.
+
+        A function of the segment's tracks and the scale only: cached (the arrays are
+        shared between callers, which only read them)."""
         idx, tr, ok = self._pose_markers(seg_name, marker_track)
+        key = (seg_name, tuple(tr.tolist()), scale)
+        if key not in self._frames_cache:
+            self._frames_cache[key] = self._segment_frames(seg_name, idx, tr, ok, scale)
+        return self._frames_cache[key]
+
+    def _segment_frames(self, seg_name, idx, tr, ok, scale):
+        sm = self.t.segments[seg_name]
         if ok.sum() < 3:
             return None
         x = self.x[:, tr[ok]]

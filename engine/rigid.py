@@ -6,6 +6,8 @@ points; a point missing in either set is left out of that batch's fit.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["fit_transform", "apply_transform", "procrustes_mean"]
@@ -41,9 +43,10 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     """
     src = np.asarray(src, dtype=float)
     dst = np.asarray(dst, dtype=float)
-    src, dst = np.broadcast_arrays(src, dst)
+    if src.shape != dst.shape:
+        src, dst = np.broadcast_arrays(src, dst)
     batch, m = src.shape[:-2], src.shape[-2]
-    n_b = int(np.prod(batch, dtype=np.int64))
+    n_b = math.prod(batch)
     if weights is not None:
         weights = np.broadcast_to(np.asarray(weights, dtype=float), batch + (m,)).reshape(n_b, m)
     src2, dst2 = src.reshape(n_b, m, 3), dst.reshape(n_b, m, 3)
@@ -101,35 +104,15 @@ def _fit_small(src, dst, weights, scale, min_points, compute_rms):
     # Horn's closed form: the rotation is the unit quaternion of the largest eigenvalue of a
     # symmetric 4x4 matrix (always a proper rotation).
     sm = np.matmul(np.swapaxes(w[..., None] * a0, -1, -2), b0) / safe_w[..., None, None]   # S_ij = sum a_i b_j
-    sxx, sxy, sxz = sm[..., 0, 0], sm[..., 0, 1], sm[..., 0, 2]
-    syx, syy, syz = sm[..., 1, 0], sm[..., 1, 1], sm[..., 1, 2]
-    szx, szy, szz = sm[..., 2, 0], sm[..., 2, 1], sm[..., 2, 2]
-    n4 = np.empty(sm.shape[:-2] + (4, 4))
-    n4[..., 0, 0] = sxx + syy + szz
-    n4[..., 0, 1] = n4[..., 1, 0] = syz - szy
-    n4[..., 0, 2] = n4[..., 2, 0] = szx - sxz
-    n4[..., 0, 3] = n4[..., 3, 0] = sxy - syx
-    n4[..., 1, 1] = sxx - syy - szz
-    n4[..., 1, 2] = n4[..., 2, 1] = sxy + syx
-    n4[..., 1, 3] = n4[..., 3, 1] = szx + sxz
-    n4[..., 2, 2] = -sxx + syy - szz
-    n4[..., 2, 3] = n4[..., 3, 2] = syz + szy
-    n4[..., 3, 3] = -sxx - syy + szz
+    # Horn's matrix and the rotation of a quaternion are linear in the entries of S and of
+    # q q^T: one matrix product each (fewer numpy calls for these small batches).
+    n4 = (sm.reshape(sm.shape[:-2] + (9,)) @ _HORN).reshape(sm.shape[:-2] + (4, 4))
     n4 = np.where(np.isfinite(n4), n4, 0.0)
     ga = (w * (a0 * a0).sum(-1)).sum(-1) / safe_w
     evals, evecs = np.linalg.eigh(n4)
-    q0, qx, qy, qz = evecs[..., 0, 3], evecs[..., 1, 3], evecs[..., 2, 3], evecs[..., 3, 3]
+    q = evecs[..., :, 3]
     lam = evals[..., 3]
-    r = np.empty(sm.shape)
-    r[..., 0, 0] = q0 * q0 + qx * qx - qy * qy - qz * qz
-    r[..., 0, 1] = 2 * (qx * qy - q0 * qz)
-    r[..., 0, 2] = 2 * (qx * qz + q0 * qy)
-    r[..., 1, 0] = 2 * (qy * qx + q0 * qz)
-    r[..., 1, 1] = q0 * q0 - qx * qx + qy * qy - qz * qz
-    r[..., 1, 2] = 2 * (qy * qz - q0 * qx)
-    r[..., 2, 0] = 2 * (qz * qx - q0 * qy)
-    r[..., 2, 1] = 2 * (qz * qy + q0 * qx)
-    r[..., 2, 2] = q0 * q0 - qx * qx - qy * qy + qz * qz
+    r = ((q[..., :, None] * q[..., None, :]).reshape(q.shape[:-1] + (16,)) @ _QROT).reshape(sm.shape)
     s = lam / np.where(ga > 0, ga, 1.0) if scale else np.ones(wsum.shape)
     t = cb - s[..., None] * np.matmul(r, ca[..., None])[..., 0]
     rms = None
@@ -138,6 +121,28 @@ def _fit_small(src, dst, weights, scale, min_points, compute_rms):
         res = ((pred - b) ** 2).sum(-1)
         rms = np.sqrt((w * res).sum(-1) / safe_w)
     return _nan_where(~ok, r, t, s, rms)
+
+
+def _linear_map(rows, n_in):
+    """(n_in, len(rows)) matrix of output entries given as {input index: coefficient}."""
+    out = np.zeros((n_in, len(rows)))
+    for j, row in enumerate(rows):
+        for i, c in row.items():
+            out[i, j] = c
+    return out
+
+
+# S (row-major xx xy xz yx yy yz zx zy zz) -> Horn's symmetric 4x4 matrix (row-major).
+_N01, _N02, _N03 = {5: 1, 7: -1}, {6: 1, 2: -1}, {1: 1, 3: -1}
+_N12, _N13, _N23 = {1: 1, 3: 1}, {6: 1, 2: 1}, {5: 1, 7: 1}
+_HORN = _linear_map([{0: 1, 4: 1, 8: 1}, _N01, _N02, _N03,
+                     _N01, {0: 1, 4: -1, 8: -1}, _N12, _N13,
+                     _N02, _N12, {0: -1, 4: 1, 8: -1}, _N23,
+                     _N03, _N13, _N23, {0: -1, 4: -1, 8: 1}], 9)
+# q q^T (row-major, q = (q0, qx, qy, qz)) -> the rotation of the unit quaternion q (row-major).
+_QROT = _linear_map([{0: 1, 5: 1, 10: -1, 15: -1}, {6: 2, 3: -2}, {7: 2, 2: 2},
+                     {9: 2, 3: 2}, {0: 1, 5: -1, 10: 1, 15: -1}, {11: 2, 1: -2},
+                     {13: 2, 2: -2}, {14: 2, 1: 2}, {0: 1, 5: -1, 10: -1, 15: 1}], 16)
 
 
 def _nan_where(bad, r, t, s, rms):
