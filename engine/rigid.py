@@ -67,11 +67,12 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
             None if rms is None else rms.reshape(batch))
 
 
-def _quat_to_rot(q0, qx, qy, qz):
-    """The 9 entries (row-major) of the rotation of unit quaternions (arrays of one shape)."""
-    return (q0 * q0 + qx * qx - qy * qy - qz * qz, 2 * (qx * qy - q0 * qz), 2 * (qx * qz + q0 * qy),
-            2 * (qy * qx + q0 * qz), q0 * q0 - qx * qx + qy * qy - qz * qz, 2 * (qy * qz - q0 * qx),
-            2 * (qz * qx - q0 * qy), 2 * (qz * qy + q0 * qx), q0 * q0 - qx * qx - qy * qy + qz * qz)
+def _rot_from_outer(o):
+    """The 9 entries (row-major) of the rotation of a unit quaternion q = (q0, qx, qy, qz),
+    from ``o[i][j] = q_i q_j`` (arrays of one shape): linear in them."""
+    return (o[0][0] + o[1][1] - o[2][2] - o[3][3], 2 * (o[1][2] - o[0][3]), 2 * (o[1][3] + o[0][2]),
+            2 * (o[2][1] + o[0][3]), o[0][0] - o[1][1] + o[2][2] - o[3][3], 2 * (o[2][3] - o[0][1]),
+            2 * (o[3][1] - o[0][2]), 2 * (o[3][2] + o[0][1]), o[0][0] - o[1][1] - o[2][2] + o[3][3])
 
 
 def _horn_entries(sm):
@@ -123,26 +124,10 @@ def _fit_small(src, dst, weights, scale, min_points, compute_rms):
     return _nan_where(~ok, r, t, s, rms)
 
 
-def _linear_map(rows, n_in):
-    """(n_in, len(rows)) matrix of output entries given as {input index: coefficient}."""
-    out = np.zeros((n_in, len(rows)))
-    for j, row in enumerate(rows):
-        for i, c in row.items():
-            out[i, j] = c
-    return out
-
-
-# S (row-major xx xy xz yx yy yz zx zy zz) -> Horn's symmetric 4x4 matrix (row-major).
-_N01, _N02, _N03 = {5: 1, 7: -1}, {6: 1, 2: -1}, {1: 1, 3: -1}
-_N12, _N13, _N23 = {1: 1, 3: 1}, {6: 1, 2: 1}, {5: 1, 7: 1}
-_HORN = _linear_map([{0: 1, 4: 1, 8: 1}, _N01, _N02, _N03,
-                     _N01, {0: 1, 4: -1, 8: -1}, _N12, _N13,
-                     _N02, _N12, {0: -1, 4: 1, 8: -1}, _N23,
-                     _N03, _N13, _N23, {0: -1, 4: -1, 8: 1}], 9)
-# q q^T (row-major, q = (q0, qx, qy, qz)) -> the rotation of the unit quaternion q (row-major).
-_QROT = _linear_map([{0: 1, 5: 1, 10: -1, 15: -1}, {6: 2, 3: -2}, {7: 2, 2: 2},
-                     {9: 2, 3: 2}, {0: 1, 5: -1, 10: 1, 15: -1}, {11: 2, 1: -2},
-                     {13: 2, 2: -2}, {14: 2, 1: 2}, {0: 1, 5: -1, 10: -1, 15: 1}], 16)
+# The same two linear maps as matrices, for small batches (one matrix product each):
+# S (row-major) -> Horn's matrix (row-major), and q q^T (row-major) -> the rotation (row-major).
+_HORN = np.array([np.ravel(_horn_entries(e.reshape(3, 3))) for e in np.eye(9)])            # (9, 16)
+_QROT = np.array([np.ravel(_rot_from_outer(e.reshape(4, 4))) for e in np.eye(16)])         # (16, 9)
 
 
 def _nan_where(bad, r, t, s, rms):
@@ -291,7 +276,7 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
         evals, evecs = np.linalg.eigh(n4)
         q[:, wi] = evecs[..., :, 3].T
         lam[wi] = evals[..., 3]
-    r3 = np.stack(_quat_to_rot(*q)).reshape(3, 3, n_b)
+    r3 = np.stack(_rot_from_outer(q[:, None] * q[None])).reshape(3, 3, n_b)
     s = lam / np.where(ga > 0, ga, 1.0) if scale else np.ones(n_b)
     t = cb - s * np.einsum("ijb,jb->ib", r3, ca)
     rms = None
