@@ -37,3 +37,19 @@ def nanmedian(x, axis: int = -1):
     hi = np.take_along_axis(v, np.minimum(cnt // 2, v.shape[-1] - 1)[..., None], axis=-1)[..., 0]
     out = np.where(cnt % 2 == 1, lo, (lo + hi) / 2.0)
     return np.where(cnt > 0, out, np.nan)
+
+
+def nan_mean_std(x, axis: int = 0):
+    """``(np.nanmean(x, axis), np.nanstd(x, axis), count)`` by plain sums (numpy's nan
+    functions cost several times more on the engine's many small arrays); all-NaN slices
+    give NaN, silently."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=float)
+    seen = ~np.isnan(x)
+    cnt = seen.sum(axis=axis)
+    x0 = np.where(seen, x, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mu = x0.sum(axis=axis) / cnt
+        sd = np.sqrt(np.where(seen, (x0 - np.expand_dims(mu, axis)) ** 2, 0.0).sum(axis=axis) / cnt)
+    return mu, sd, cnt

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ._util import quiet_nan
+from ._util import nan_mean_std, quiet_nan
 from .rigid import fit_transform, apply_transform
 from .stats import DistanceStats
 
@@ -186,14 +186,7 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
             continue
         seg = p[lo:t0 + 1]
         diff = seg[:, cols_alive] - seg[:, [frags.column[k]]]
-        d = np.sqrt(np.einsum("fci,fci->fc", diff, diff))
-        # nanstd by hand (a few hundred calls: numpy's costs several times more).
-        seen_d = ~np.isnan(d)
-        cnt = seen_d.sum(0)
-        d0 = np.where(seen_d, d, 0.0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            mu = d0.sum(0) / cnt
-            sd = np.sqrt(np.where(seen_d, (d0 - mu) ** 2, 0.0).sum(0) / cnt)
+        _, sd, cnt = nan_mean_std(np.sqrt(np.einsum("fci,fci->fc", diff, diff)), axis=0)
         sd = np.where(cnt >= min(3, t0 - lo + 1), sd, np.inf)
         order = np.argsort(sd)[:n_partners]
         order = order[sd[order] <= max(partner_std_mm, np.sort(sd)[min(2, sd.size - 1)])]
@@ -442,13 +435,8 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
                 step = max(1, 1_000_000 // max(ro.size * width * width, 1))
                 for b0 in range(0, len(gis), step):
                     sub_all = dd[:, gidx[b0:b0 + step]]                                 # (f, G, L)
-                    with np.errstate(invalid="ignore", divide="ignore"):
-                        diff = sub_all[:, :, :, None] - sub_all[:, :, None, :]         # (f, G, L, L)
-                        ok_d = ~np.isnan(diff)
-                        n_d = ok_d.sum(0)
-                        diff = np.where(ok_d, diff, 0.0)
-                        mu_d = diff.sum(0) / n_d
-                        sd_d = np.sqrt(np.where(ok_d, (diff - mu_d) ** 2, 0.0).sum(0) / n_d)
+                    mu_d, sd_d, _ = nan_mean_std(sub_all[:, :, :, None] - sub_all[:, :, None, :], axis=0)
+                    with np.errstate(invalid="ignore"):
                         same_b = (sd_d < strict_mm) & (np.abs(mu_d) < 0.1)            # (G, L, L)
                     same_b[:, np.arange(width), np.arange(width)] = True
                     for j, gi in enumerate(gis[b0:b0 + step]):

@@ -6,7 +6,7 @@ import warnings
 
 import numpy as np
 
-from kdlabel.engine._util import nanmedian
+from kdlabel.engine._util import nan_mean_std, nanmedian
 
 
 def test_nanmedian_equals_numpy_on_random_shapes_gaps_and_infinities():
@@ -28,3 +28,22 @@ def test_nanmedian_equals_numpy_on_random_shapes_gaps_and_infinities():
             np.testing.assert_array_equal(got, want, err_msg=f"shape {shape}, axis {axis}")
             checked += 1
     assert checked > 500
+
+
+def test_nan_mean_std_equals_numpy_with_gaps_and_empty_slices():
+    rng = np.random.default_rng(5)
+    for shape, axis in (((30, 7), 0), ((4, 25, 3), 1), ((6, 5, 4, 4), 0)):
+        x = rng.normal(size=shape) * 100
+        x[rng.random(shape) < 0.3] = np.nan
+        idx = [slice(None)] * x.ndim
+        idx[(axis + 1) % x.ndim] = 0
+        x[tuple(idx)] = np.nan                              # all-NaN slices along the axis: NaN out
+        mu, sd, cnt = nan_mean_std(x, axis=axis)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            want_mu, want_sd = np.nanmean(x, axis=axis), np.nanstd(x, axis=axis)
+        np.testing.assert_array_equal(np.isnan(mu), np.isnan(want_mu))
+        assert np.isnan(mu).any() and np.isnan(sd).any()
+        np.testing.assert_allclose(mu[~np.isnan(mu)], want_mu[~np.isnan(want_mu)], rtol=1e-12)
+        np.testing.assert_allclose(sd[~np.isnan(sd)], want_sd[~np.isnan(want_sd)], rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(cnt, (~np.isnan(x)).sum(axis=axis))
