@@ -26,7 +26,7 @@ def fit_transform(src: np.ndarray, dst: np.ndarray, *, scale: bool = False, weig
     weights : ndarray of shape (m,) or (..., m), optional
         Non-negative point weights.
     min_points : int
-        Batches with fewer valid points get NaN results.
+        Batches with fewer valid points (seen in both sets, weight > 0) get NaN results.
     compute_rms : bool
         Compute the residual (else ``rms`` is None: a caller that only applies
         the transform saves that pass over the points).
@@ -94,7 +94,7 @@ def _fit_small(src, dst, weights, scale, min_points, compute_rms):
     if weights is not None:
         w = w * weights
     wsum = w.sum(-1)
-    ok = (valid.sum(-1) >= min_points) & (wsum > 0)
+    ok = ((w > 0).sum(-1) >= min_points) & (wsum > 0)       # points that count: seen, weight > 0
     safe_w = np.where(wsum > 0, wsum, 1.0)
     a = np.where(valid[..., None], src, 0.0)
     b = np.where(valid[..., None], dst, 0.0)
@@ -208,7 +208,7 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
     if weights is not None:
         w *= weights.T
     wsum = w.sum(0)
-    ok = (valid.sum(0) >= min_points) & (wsum > 0)
+    ok = ((w > 0).sum(0) >= min_points) & (wsum > 0)
     inv = 1.0 / np.where(wsum > 0, wsum, 1.0)
     a = np.where(valid, a_in, 0.0)
     b = np.where(valid, b_in, 0.0)

@@ -383,6 +383,15 @@ def test_fit_transform_min_points():
     # all-NaN batch
     rr, tt, ss, rms = fit_transform(np.full((4, 3), np.nan), np.zeros((4, 3)))
     assert np.isnan(rr).all() and np.isnan(rms)
+    # points of weight 0 do not count: two weighted points fix no rotation (nor, alone, a
+    # scale), in small batches and big ones alike
+    w = np.ones((3, 4))
+    w[0, :2] = 0.0                 # 2 weighted points among 4 seen
+    for n in (3, 600):
+        big_src, big_dst, big_w = (np.concatenate([a] * (n // 3)) for a in (src, dst, w))
+        rr, tt, ss, rms = fit_transform(big_src, big_dst, scale=True, weights=big_w)
+        assert np.isnan(ss[0::3]).all() and np.isnan(rr[0::3]).all()
+        np.testing.assert_allclose(ss[2::3], 1.0, atol=1e-9)
 
 
 # --------------------------------------------------------------------------
