@@ -465,3 +465,34 @@ def test_batched_fits_agree_with_lapack_below_and_above_the_qcp_batch_size():
     np.testing.assert_allclose(t_big[rest], t_sm[rest], atol=1e-6)
     np.testing.assert_allclose(r_big[40:], r[40:], atol=0.05)        # and it is the truth
     np.testing.assert_allclose(np.linalg.det(r_big), 1.0, atol=1e-9)
+
+
+@pytest.mark.parametrize("scale", [False, True])
+def test_big_and_small_batch_fits_agree_with_gaps_and_weights(scale):
+    # The structure-of-arrays path (>= _QCP_MIN_BATCH fits) against the small-batch path on
+    # the same fits: noisy similarities, missing points in either set, weights (some zero).
+    from kdlabel.engine import rigid
+
+    rng = np.random.default_rng(11)
+    n, m = rigid._QCP_MIN_BATCH + 172, 5
+    src = rng.normal(size=(n, m, 3)) * 80
+    rot = np.linalg.qr(rng.normal(size=(n, 3, 3)))[0]
+    rot *= np.sign(np.linalg.det(rot))[:, None, None]
+    dst = (np.einsum("bij,bmj->bmi", rot, src) * rng.uniform(0.8, 1.2, (n, 1, 1))
+           + rng.normal(size=(n, 1, 3)) * 500 + rng.normal(size=(n, m, 3)))
+    src[rng.random((n, m)) < 0.15] = np.nan
+    dst[rng.random((n, m)) < 0.15] = np.nan
+    w = rng.uniform(0.05, 2.0, (n, m))
+    w[rng.random((n, m)) < 0.1] = 0.0
+    big = fit_transform(src, dst, scale=scale, weights=w)
+    small = [fit_transform(src[i:i + 50], dst[i:i + 50], scale=scale, weights=w[i:i + 50])
+             for i in range(0, n, 50)]
+    small = [np.concatenate(part) for part in zip(*small)]
+    for a, b in zip(big, small):
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    ok = ~np.isnan(big[2])
+    assert 0.5 * n < ok.sum() < n              # some fits have too few points, most do not
+    np.testing.assert_allclose(big[0][ok], small[0][ok], atol=1e-7)
+    np.testing.assert_allclose(big[1][ok], small[1][ok], atol=1e-5)
+    np.testing.assert_allclose(big[2][ok], small[2][ok], rtol=1e-10)
+    np.testing.assert_allclose(big[3][ok], small[3][ok], rtol=1e-7, atol=1e-7)
