@@ -116,8 +116,12 @@ def find_fragments(points_mm: np.ndarray, *, max_jump_mm: float | None = None) -
     begin = present.copy()
     begin[1:] &= ~present[:-1]
     if max_jump_mm is not None and n_frames > 1:
-        step = np.linalg.norm(np.diff(p, axis=0), axis=-1)
-        begin[1:] |= present[1:] & present[:-1] & (step > max_jump_mm)
+        # Steps of the samples present in consecutive frames only (most columns of a
+        # fragmented file are empty at any time).
+        f, c = np.nonzero(present[1:] & present[:-1])
+        d = p[f + 1, c] - p[f, c]
+        jump = np.sqrt((d * d).sum(-1)) > max_jump_mm
+        begin[f[jump] + 1, c[jump]] = True
     # Column-major numbering: fragments of one column are consecutive.
     bt = begin.T
     cum = np.cumsum(bt.ravel()).reshape(bt.shape) - 1
