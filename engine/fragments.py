@@ -196,7 +196,7 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
         order = order[sd[order] <= max(partner_std_mm, np.sort(sd)[min(2, sd.size - 1)])]
         if order.size < 3:
             continue
-        partners[k] = (idm[t0, cols_alive[order]].astype(int), cols_alive[order], float(np.nanmean(sd[order])))
+        partners[k] = (idm[t0, cols_alive[order]].astype(int), cols_alive[order], float(np.mean(sd[order])))
 
     # Process fragment starts in time order; dormant = ended tracks awaiting a continuation.
     starts = np.argsort(frags.start, kind="stable")
@@ -260,12 +260,12 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
         if fit_rows:
             rows_f = np.array(fit_rows)
             r, t, s, rms = fit_transform(src[rows_f], dst[rows_f])
-            for j, i in enumerate(fit_rows):
-                if np.isnan(rms[j]):
-                    continue
-                k = dormant[cands[i]]
-                pred[i] = apply_transform(r[j], t[j], s[j], p[frags.stop[k] - 1, frags.column[k]][None])[0]
-                tol[i] = gate_mm + 2.0 * float(rms[j]) + partners[k][2]
+            ks = np.array([dormant[cands[i]] for i in fit_rows])
+            last_pos = p[frags.stop[ks] - 1, frags.column[ks]]                      # (F, 3)
+            fitted = ~np.isnan(rms)
+            rows_ok = rows_f[fitted]
+            pred[rows_ok] = apply_transform(r[fitted], t[fitted], s[fitted], last_pos[fitted][:, None])[:, 0]
+            tol[rows_ok] = gate_mm + 2.0 * rms[fitted] + np.array([partners[k][2] for k in ks[fitted]])
         newpos = np.array([p[t1, frags.column[g]] for g in new])
         cost = np.linalg.norm(newpos[:, None] - pred[None], axis=-1)
         cost = np.where(np.isnan(cost) | (cost > tol[None]), 1e9, cost)
