@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ._util import nan_mean_std, quiet_nan
+from ._util import nan_mean_std, nanmedian, quiet_nan
 from .rigid import fit_transform, apply_transform
 from .stats import DistanceStats
 
@@ -359,7 +359,7 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         rows = rows[np.linspace(0, rows.size - 1, max_samples).round().astype(int)]
     q = p[rows]
     with np.errstate(invalid="ignore"):
-        centre = np.nanmedian(q, axis=1, keepdims=True)
+        centre = nanmedian(q, axis=1)[:, None]
         seen = ~np.isnan(q[..., 0])
         dist_c = np.linalg.norm(q - centre, axis=-1)
         far = dist_c > body_radius_mm
@@ -471,7 +471,7 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # of different spans, and a knee marker over a stance phase can be nearer the body's
     # centre than its joint centre over a swing.
     with np.errstate(invalid="ignore"):
-        body = np.nanmedian(np.where(flagged[None, :, None], np.nan, q), axis=1, keepdims=True)
+        body = nanmedian(np.where(flagged[None, :, None], np.nan, q), axis=1)[:, None]
         inner = np.linalg.norm(q - body, axis=-1)                               # (f, n)
     near = np.where(np.isnan(mean), np.inf, mean)
     for j in range(n):
