@@ -182,6 +182,25 @@ def _procrustes_means(q, sets, *, n_iter: int = 3):
     return [ref[b, :len(st)] for b, st in enumerate(sets)]
 
 
+def _fit_predict(local, w, x):
+    """Markers predicted from their partners seen in x.
+
+    local : (..., 1 + n_p, 3) each marker (row 0) and its partners in a common frame;
+    w : (..., n_p) partner weights (1: partner proper; less: spare); x : (..., n_p, 3) the
+    partners' positions, NaN = not seen (leading axes broadcast against local's and w's).
+    Spares only stand in where fewer than three partners proper are seen.
+    Returns (..., 3), NaN where fewer than three partners are seen.
+    """
+    if (w == 1.0).all():
+        wf = None
+    else:
+        prim = w >= 1.0
+        n_prim = (prim & ~np.isnan(x[..., 0])).sum(-1)
+        wf = np.where(prim, 1.0, np.where(n_prim[..., None] >= 3, 0.0, w))
+    r, t, _, _ = fit_transform(np.broadcast_to(local[..., 1:, :], x.shape), x, compute_rms=False, weights=wf)
+    return np.einsum("...ij,...j->...i", r, local[..., 0, :]) + t
+
+
 @dataclass
 class SubjectModel:
     """Per-marker rigid predictors.
@@ -348,27 +367,11 @@ class SubjectModel:
             p = p[None]
         out = np.full(p.shape, np.nan)
         ks = range(self.n_markers) if markers is None else markers
-        # One batched fit per partner count (all markers with k partners at once).
-        groups: dict[int, list[int]] = {}
-        for k in ks:
-            if len(self.partners[k]) >= 3:
-                groups.setdefault(len(self.partners[k]), []).append(k)
-        for n_p, members in groups.items():
+        for members in self._groups(ks):
             idx = np.array([self.partners[k] for k in members])              # (G, n_p)
             local = np.stack([self.local_mm[k] for k in members])             # (G, 1 + n_p, 3)
             w = np.stack([self.weights[k] for k in members])                  # (G, n_p)
-            x = p[:, idx]                                                      # (f, G, n_p, 3)
-            if (w == 1.0).all():
-                wf = None
-            else:
-                # Spares only stand in where fewer than three partners proper are seen.
-                prim = w >= 1.0
-                n_prim = (prim & ~np.isnan(x[..., 0])).sum(-1)                 # (f, G)
-                wf = np.where(prim, 1.0, np.where(n_prim[..., None] >= 3, 0.0, w))
-            r, t, s, _ = fit_transform(np.broadcast_to(local[:, 1:], x.shape), x, compute_rms=False,
-                                       weights=wf)
-            pred = np.einsum("fgij,gj->fgi", r, local[:, 0]) + t
-            out[:, members] = pred
+            out[:, members] = _fit_predict(local, w, p[:, idx])               # x (f, G, n_p, 3)
         return out[0] if single else out
 
     @quiet_nan
@@ -397,28 +400,25 @@ class SubjectModel:
         out = np.array(pred_before, dtype=float, copy=True)
         if same.all():
             return out
-        groups: dict[int, list[int]] = {}
-        for k in range(self.n_markers):
-            if len(self.partners[k]) >= 3:
-                groups.setdefault(len(self.partners[k]), []).append(k)
         changed = ~same
-        for members in groups.values():
+        for members in self._groups(range(self.n_markers)):
             idx = np.array([self.partners[k] for k in members])              # (G, n_p)
             f, g = np.nonzero(changed[:, idx].any(axis=-1))                   # frames x members to redo
             if f.size == 0:
                 continue
             local = np.stack([self.local_mm[k] for k in members])[g]          # (N, 1 + n_p, 3)
             w = np.stack([self.weights[k] for k in members])[g]               # (N, n_p)
-            x = p[f[:, None], idx[g]]                                         # (N, n_p, 3)
-            if (w == 1.0).all():
-                wf = None
-            else:
-                prim = w >= 1.0
-                n_prim = (prim & ~np.isnan(x[..., 0])).sum(-1)
-                wf = np.where(prim, 1.0, np.where(n_prim[:, None] >= 3, 0.0, w))
-            r, t, _, _ = fit_transform(local[:, 1:], x, compute_rms=False, weights=wf)
-            out[f, np.asarray(members)[g]] = np.einsum("nij,nj->ni", r, local[:, 0]) + t
+            out[f, np.asarray(members)[g]] = _fit_predict(local, w, p[f[:, None], idx[g]])
         return out
+
+    def _groups(self, ks) -> list:
+        """The markers of ks that have a predictor, grouped by partner count (one batched fit
+        per group)."""
+        groups: dict[int, list[int]] = {}
+        for k in ks:
+            if len(self.partners[k]) >= 3:
+                groups.setdefault(len(self.partners[k]), []).append(k)
+        return list(groups.values())
 
     def to_dict(self) -> dict:
         return {"n_markers": self.n_markers,
