@@ -233,8 +233,8 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
     scale_n = np.maximum(np.abs(np.stack(diag + off)).max(0), 1e-300)
     gg = ga * gb
     lam = np.sqrt(np.where(np.isfinite(gg) & (gg > 0), gg, 0.0)) * (1.0 + 1e-9) + 1e-12 * scale_n
-    # Newton's steps, on the fits still moving only once they are a minority.
-    idx = None
+    # Newton's steps, on the fits still moving only once they are a minority (idx: which).
+    idx = np.arange(n_b)
     la, c2a, c1a, c0a, tol = lam, c2, c1, c0, 1e-13 * scale_n
     for _ in range(60):
         l2 = la * la
@@ -244,22 +244,14 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
             step = np.where(dp > 0, p / dp, 0.0)
         step = np.where(np.isfinite(step), step, 0.0)
         la = la - step
-        if idx is None:
-            lam = la
-        else:
-            lam[idx] = la
+        lam[idx] = la
         moving = np.abs(step) > tol
         n_moving = int(np.count_nonzero(moving))
         if n_moving == 0:
             break
         if n_moving < 0.5 * la.size:
-            sel = np.flatnonzero(moving)
-            if idx is None:
-                lam = lam.copy()
-                idx = sel
-            else:
-                idx = idx[sel]
-            la, c2a, c1a, c0a, tol = la[sel], c2a[sel], c1a[sel], c0a[sel], tol[sel]
+            idx = idx[moving]
+            la, c2a, c1a, c0a, tol = la[moving], c2a[moving], c1a[moving], c0a[moving], tol[moving]
     adj = _adjugate_rows([[nn[i][j] - lam if i == j else nn[i][j] for j in range(4)] for i in range(4)])
     norm = np.sqrt((adj * adj).sum(1))                                       # (4, B)
     best = np.argmax(norm, axis=0)
