@@ -98,6 +98,11 @@ class MatchOptions:
     missing_penalty, missing_penalty_variable, fail_penalty : float
         Score per bony / variable template marker left unmatched; score of a
         segment that cannot be matched at all.
+    lone_penalty : float
+        Added when a two-marker segment keeps only one (its bony marker, the
+        variable one absent from the trial): one point gives the segment
+        neither shape nor orientation, so a plausible second track should
+        win unless it fits badly.
     max_candidates : int
         Candidate tracks kept per marker (best placement first).
     max_hypotheses, max_hypotheses_root : int
@@ -174,6 +179,7 @@ class MatchOptions:
     reach_weight: float = 1.0
     missing_penalty: float = 6.0
     missing_penalty_variable: float = 6.0
+    lone_penalty: float = 4.0
     fail_penalty: float = 20.0
     max_candidates: int = 25
     max_hypotheses: int = 3000
@@ -786,7 +792,15 @@ class _Matcher:
         # only when nothing else fits.
         var_free = {i for i in free if var[i]}
         miss_cost = np.where(var, o.missing_penalty_variable, o.missing_penalty)
-        plans = [(min(1, max_missing), var_free)] + [(k, set(free)) for k in range(0, max_missing + 1)]
+        # A two-marker segment may keep one marker alone when the other is absent from the
+        # trial (a thigh without its wand, or without its knee): otherwise the nearest rigid
+        # neighbour (the shank's SHN, the thigh's THI) stands in for the absent one, and the
+        # labels below it shift. Bony markers are otherwise left out only when nothing fits.
+        if m_total == 2 and not var.all():
+            n_required, first_missing, first_set = 1, 1, set(free)
+        else:
+            n_required, first_missing, first_set = min(m_total, 2), min(1, max_missing), var_free
+        plans = [(first_missing, first_set)] + [(k, set(free)) for k in range(0, max_missing + 1)]
         for allow_missing, missable in plans:
             if root and not anchors:
                 hyps = self._root_search(sm, var, tol, free, allow_missing, missable)
@@ -797,7 +811,7 @@ class _Matcher:
                                     miss_cost=miss_cost)
             if hyps:
                 n_assigned = (_hyp_array(hyps)[1] >= 0).sum(axis=1)
-                hyps = [hyps[r] for r in np.flatnonzero(n_assigned >= min(m_total, 2))]
+                hyps = [hyps[r] for r in np.flatnonzero(n_assigned >= n_required)]
             if root:
                 hyps = [h for h in hyps if self._root_ratio_ok(sm, var, h)]
             if hyps:
@@ -928,6 +942,9 @@ class _Matcher:
         pen = np.array([o.missing_penalty_variable if var[i] else o.missing_penalty for i in keys])
         missing_all = ((a_all == -1) * pen).sum(axis=1)
         assigned = a_all >= 0
+        if len(keys) == 2:
+            # One marker of a two-marker segment says nothing of its shape or orientation.
+            missing_all = missing_all + o.lone_penalty * (assigned.sum(axis=1) == 1)
         # Hypotheses grouped by the template markers they assign, groups in order of appearance.
         code = assigned @ (1 << np.arange(len(keys), dtype=np.int64))
         _, first, inv = np.unique(code, return_index=True, return_inverse=True)
@@ -1035,6 +1052,7 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     mt.scale0 = scale0
     state = (np.full(n_tr, -1), np.zeros(n_tr), np.full(ms.n_markers, -1), scale0)
     total, state, segs = _solve(mt, template, ms.root.name, state, 0)
+    state, segs = _order_repair(mt, template, state, segs)
     state, segs = _mirror_repair(mt, template, state, segs)
     tm, tc, mk, scale = state
     _fill_by_elimination(mt, template, tm, tc, mk)
@@ -1246,6 +1264,43 @@ def _set_mirror_refs(mt, ms, seg_name, mk):
                 ref[i] = int(mk[mb])
         if ref:
             mt.mirror_ref[s] = ref
+
+
+def _order_repair(mt, template, state, segs):
+    """Solve each left/right pair of limbs again, the right side first, and keep the cheaper.
+
+    Siblings are solved one after the other, so the limb solved first may
+    take its mirror image's tracks when those fit it better than its own
+    (its own limb lacks a marker: the right leg, complete, is a better left
+    leg than the left leg without its thigh marker); the limb solved second
+    is then left with the rest, shifted by a marker. Solving the pair in the
+    other order and comparing the two totals undoes that.
+    """
+    ms = template.marker_set
+    by_name = {r.name: r for r in segs}
+    for seg_a, seg_b in _mirror_pairs(ms):
+        sub = _subtree(ms, seg_a) + _subtree(ms, seg_b)
+        if not all(s in by_name for s in sub):
+            continue
+        base = sum(by_name[s].score for s in sub)
+        st = _clear_subtree(ms, _clear_subtree(ms, state, seg_a), seg_b)
+        depth = 1 if ms.segment(seg_a).parent == ms.root.name else 2
+        total, new_segs = 0.0, []
+        for name in (seg_b, seg_a):
+            got = _solve(mt, template, name, st, depth, base - total)
+            if got is None:
+                break
+            c_total, st, c_segs = got
+            total += c_total
+            new_segs += c_segs
+        else:
+            if total < base:
+                log.debug("order repair of %s/%s: %.2f -> %.2f", seg_a, seg_b, base, total)
+                state = st
+                for r in new_segs:
+                    by_name[r.name] = r
+    order = {s.name: k for k, s in enumerate(ms.segments)}
+    return state, sorted(by_name.values(), key=lambda r: order[r.name])
 
 
 def _mirror_repair(mt, template, state, segs):

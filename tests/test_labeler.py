@@ -37,15 +37,15 @@ def test_varied_synthetic_subject_fragmented(seed, height_m):
     assert np.all(res.confidence[res.assignment < 0] == 0)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "measured 67.6 % correct, 32 % false: with LTHI (or LKNE) absent from the trial the left leg "
-    "chain is matched shifted by one marker; missing LFIN, LUPA or RTOE instead is handled "
-    "(97-100 % correct, 0 % false)"))
-def test_ghosts_and_zero_gaps_and_missing_marker_stay_unlabeled():
+# A thigh without its THI keeps its knee alone (without its KNE, its THI); before, the left
+# leg took the complete right leg and the right thigh the left shank's SHN (67.6 % correct,
+# 32 % false with LTHI absent; 84.8 % and 6.7 % with LKNE absent).
+@pytest.mark.parametrize("gone_marker", ["LTHI", "RTHI", "LKNE"])
+def test_ghosts_and_zero_gaps_and_missing_marker_stay_unlabeled(gone_marker):
     tr = _trial(5)
     ms = builtin_marker_set("cmu41")
     pts = tr.points_mm.copy()
-    gone = ms.index("LTHI")
+    gone = ms.index(gone_marker)
     pts[:, gone] = np.nan                                     # a marker the trial lacks entirely
     rng = np.random.default_rng(5)
     p = add_ghosts(Perturbed(points_mm=pts, truth=np.arange(ms.n_markers)), rng=rng, n_ghosts=15,
