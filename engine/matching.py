@@ -224,6 +224,8 @@ class SegmentMatch:
     margin : float
         Score difference to the best hypothesis that labels differently.
     n_hypotheses : int
+    failed : bool
+        No hypothesis fitted: only the markers the parent labeled (``fail_penalty``).
     """
 
     name: str
@@ -232,6 +234,7 @@ class SegmentMatch:
     shape_residual: float = np.nan
     margin: float = 0.0
     n_hypotheses: int = 0
+    failed: bool = False
 
 
 @dataclass
@@ -693,7 +696,8 @@ class _Matcher:
         return [{idx[a]: trs[p[a]] for a in range(len(idx))} for p in perms]
 
     # ---- one segment --------------------------------------------------------
-    def match_segment(self, seg_name, marker_track, track_marker, scale, *, root=False, need=None):
+    def match_segment(self, seg_name, marker_track, track_marker, scale, *, root=False, need=None,
+                      also_missable=frozenset()):
         """Best few hypotheses for one segment given a partial labeling.
 
         Results depend on the labels of the segment's own, context, parent and
@@ -713,14 +717,14 @@ class _Matcher:
             related |= set(self.ms.segment_indices(self.ms.root.name))
         related = sorted(related)
         key = (seg_name, tuple(marker_track[related]), scale,
-               tuple(sorted(self.mirror_ref.get(seg_name, {}).items())))
+               tuple(sorted(self.mirror_ref.get(seg_name, {}).items())), also_missable)
         if key not in self._cache:
             tm_rel = np.full_like(track_marker, -1)
             for m in related:
                 if marker_track[m] >= 0:
                     tm_rel[marker_track[m]] = m
             self._cache[key] = self._match_segment(seg_name, sm, midx, marker_track, tm_rel, scale, root,
-                                                   n_results=self.o.cache_results)
+                                                   n_results=self.o.cache_results, also_missable=also_missable)
         results = self._cache[key]
         rel_tracks = {int(marker_track[m]) for m in related if marker_track[m] >= 0}
         used = set(np.flatnonzero(track_marker >= 0).tolist()) - rel_tracks
@@ -730,7 +734,8 @@ class _Matcher:
         need = need or max(self.o.branch, self.o.branch_trunk)
         if len(kept) >= min(need, len(results)) and kept:
             return kept
-        return self._match_segment(seg_name, sm, midx, marker_track, track_marker, scale, root)
+        return self._match_segment(seg_name, sm, midx, marker_track, track_marker, scale, root,
+                                   also_missable=also_missable)
 
     def _pose_markers(self, seg_name, marker_track):
         """A segment's marker indices, their tracks, and which are labeled and present
@@ -743,7 +748,8 @@ class _Matcher:
         """Whether segment_frames(context) has a pose."""
         return bool(context) and int(self._pose_markers(context, marker_track)[2].sum()) >= 3
 
-    def _match_segment(self, seg_name, sm, midx, marker_track, track_marker, scale, root, n_results=None):
+    def _match_segment(self, seg_name, sm, midx, marker_track, track_marker, scale, root, n_results=None,
+                       also_missable=frozenset()):
         o = self.o
         present = sm.present
         var = self.variable[midx]
@@ -751,7 +757,7 @@ class _Matcher:
                    if present[i] and marker_track[midx[i]] >= 0]
         free = [i for i in range(len(midx)) if present[i] and marker_track[midx[i]] < 0]
         fail = [SegmentMatch(name=seg_name, tracks={int(midx[i]): j for i, j in anchors},
-                             score=o.fail_penalty if free else 0.0)]
+                             score=o.fail_penalty if free else 0.0, failed=bool(free))]
         if not free:
             return fail
         unl = np.flatnonzero(track_marker < 0)
@@ -800,6 +806,10 @@ class _Matcher:
             n_required, first_missing, first_set = 1, 1, set(free)
         else:
             n_required, first_missing, first_set = min(m_total, 2), min(1, max_missing), var_free
+            # Markers the caller lets go (shared with a child segment that failed: see _solve),
+            # and those shared with the parent that the parent left out (likely absent).
+            shared = {self.ms.index(m) for m in self.ms.segment(seg_name).shared}
+            first_set = first_set | {i for i in free if int(midx[i]) in also_missable or int(midx[i]) in shared}
         plans = [(first_missing, first_set)] + [(k, set(free)) for k in range(0, max_missing + 1)]
         for allow_missing, missable in plans:
             if root and not anchors:
@@ -1124,27 +1134,45 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
             return total < best[0]
         return budget == np.inf or total < budget
 
-    for res in results:
-        total = res.score
-        if not beats(total):
-            continue
-        st = _commit(mt, template, seg, res, state, depth == 0)
-        segs = [res]
-        for child in _children_by_size(ms, seg_name):
-            limit = best[0] if best is not None else budget
-            bound = np.inf if limit == np.inf else limit - total
-            got = _solve(mt, template, child.name, st, depth + 1, bound)
-            if got is None:
-                total = None
-                break
-            c_total, st, c_segs = got
-            total += c_total
-            segs += c_segs
+    def run(candidates):
+        nonlocal best
+        for res in candidates:
+            total = res.score
             if not beats(total):
-                total = None
-                break
-        if total is not None and beats(total):
-            best = (total, st, segs)
+                continue
+            st = _commit(mt, template, seg, res, state, depth == 0)
+            segs = [res]
+            for child in _children_by_size(ms, seg_name):
+                limit = best[0] if best is not None else budget
+                bound = np.inf if limit == np.inf else limit - total
+                got = _solve(mt, template, child.name, st, depth + 1, bound)
+                if got is None:
+                    total = None
+                    break
+                c_total, st, c_segs = got
+                total += c_total
+                segs += c_segs
+                if not beats(total):
+                    total = None
+                    break
+            if total is not None and beats(total):
+                best = (total, st, segs)
+
+    run(results)
+    if best is not None and depth > 0:
+        # A child that found nothing may have lost its tracks to this segment: a marker they
+        # share (a wrist marker absent from the window, the hand's finger marker taken for it).
+        # Try this segment again with those shared markers allowed to be absent.
+        shared = set()
+        for r in best[2]:
+            if r.failed and ms.segment(r.name).parent == seg_name:
+                shared |= set(ms.segment(r.name).shared)
+        shared = frozenset(ms.index(m) for m in shared)
+        if shared:
+            again = mt.match_segment(seg_name, mk, tm, scale, need=max(branch, mt.o.branch_max),
+                                     also_missable=shared)
+            again = [r for r in again if any(m not in r.tracks for m in shared)][:branch]
+            run(again)
     return best
 
 

@@ -37,6 +37,21 @@ def test_varied_synthetic_subject_fragmented(seed, height_m):
     assert np.all(res.confidence[res.assignment < 0] == 0)
 
 
+def test_marker_absent_from_calibration_window_lends_its_label_to_nobody():
+    """On this subject LWRB is cut into fragments none of which covers the calibration window:
+    the forearm used to take LFIN for LWRB (the hand then found nothing) and the finger and
+    wrist labels stayed swapped over the trial (92.7 % correct, 4.0 % false). A shared marker the
+    parent leaves out may be absent from the child too, and a parent whose child finds nothing
+    is tried again with their shared markers allowed to be absent."""
+    tr = _trial(6)
+    ms = builtin_marker_set("cmu41")
+    x, truth = unlabeled_input(tr.points_mm, np.arange(ms.n_markers), rate_hz=tr.rate_hz, seed=6)
+    res = label_trial(x, builtin_template("cmu41"), rate_hz=tr.rate_hz)
+    sc = score(res.assignment, truth, x, ms)
+    assert sc.false <= 0.002, str(sc)
+    assert sc.correct >= 0.95, str(sc)
+
+
 # A thigh without its THI keeps its knee alone (without its KNE, its THI); before, the left
 # leg took the complete right leg and the right thigh the left shank's SHN (67.6 % correct,
 # 32 % false with LTHI absent; 84.8 % and 6.7 % with LKNE absent).
