@@ -98,6 +98,11 @@ class MatchOptions:
     missing_penalty, missing_penalty_variable, fail_penalty : float
         Score per bony / variable template marker left unmatched; score of a
         segment that cannot be matched at all.
+    absent_pass, absent_penalty, absent_gain : bool, float, float
+        When the matching leaves a marker without a track, search again with
+        any one marker per segment allowed absent from the trial, at
+        ``absent_penalty`` per bony marker, and keep that labeling when its
+        total score is lower by more than ``absent_gain``.
     lone_penalty : float
         Added when a two-marker segment keeps only one (its bony marker, the
         variable one absent from the trial): one point gives the segment
@@ -180,6 +185,9 @@ class MatchOptions:
     missing_penalty: float = 6.0
     missing_penalty_variable: float = 6.0
     lone_penalty: float = 4.0
+    absent_pass: bool = True
+    absent_penalty: float = 12.0
+    absent_gain: float = 30.0
     fail_penalty: float = 20.0
     max_candidates: int = 25
     max_hypotheses: int = 3000
@@ -308,6 +316,7 @@ class _Matcher:
         self.scale0 = None
         self._unlabeled_mask = None   # (n_tracks,) bool: tracks unlabeled in the current match
         self.missing_cover = None     # (n_tracks,) fraction of the window a track is not seen
+        self.absent_pass = False      # any one marker of a segment may be absent (see match_articulated)
 
     # ---- poses of labeled segments -----------------------------------------
     def segment_frames(self, seg_name, marker_track, scale):
@@ -631,12 +640,28 @@ class _Matcher:
         fixes a scale for every candidate pair of tracks, and every further marker must fit
         that scale (incrementally, so the search stays small among many tracks)."""
         o = self.o
+        out = []
+        # Without an anchor, the longest bony edge must be present; with a marker allowed
+        # absent, each bony marker is also tried absent with the longest edge of the others.
+        drops = [None]
+        if allow_missing >= 1:
+            drops += [i for i in free if not var[i] and (missable is None or i in missable)]
+        for drop in drops:
+            pts = [i for i in free if i != drop]
+            out += self._root_search_base(sm, var, tol, pts, allow_missing - (drop is not None),
+                                          missable, o.max_hypotheses_root - len(out),
+                                          {} if drop is None else {drop: -1})
+            if len(out) >= o.max_hypotheses_root:
+                break
+        return out
+
+    def _root_search_base(self, sm, var, tol, pts, allow_missing, missable, limit, fixed):
+        o = self.o
         shape = sm.shape_mm
-        pts = [i for i in free]
         bony = [i for i in pts if not var[i]]
         dt = np.linalg.norm(shape[:, None] - shape[None], axis=-1)
         pairs_t = [(a, b) for ai, a in enumerate(bony) for b in bony[ai + 1:]]
-        if not pairs_t:
+        if not pairs_t or limit <= 0:
             return []
         a0, b0 = max(pairs_t, key=lambda ab: dt[ab[0], ab[1]])
         rt = o.root_ratio_tol_internal
@@ -646,12 +671,11 @@ class _Matcher:
         rest = [i for i in pts if i not in (a0, b0)]
         rest.sort(key=lambda i: (var[i], -dt[i, a0] - dt[i, b0]))
         out = []
-        limit = o.max_hypotheses_root
         for j, k in cand_pairs:
             if len(out) >= limit:
                 break
             scale = r[j, k]
-            chosen = {a0: int(j), b0: int(k)}
+            chosen = {**fixed, a0: int(j), b0: int(k)}
 
             def rec(q, chosen, n_missing):
                 if len(out) >= limit:
@@ -717,7 +741,7 @@ class _Matcher:
             related |= set(self.ms.segment_indices(self.ms.root.name))
         related = sorted(related)
         key = (seg_name, tuple(marker_track[related]), scale,
-               tuple(sorted(self.mirror_ref.get(seg_name, {}).items())), also_missable)
+               tuple(sorted(self.mirror_ref.get(seg_name, {}).items())), also_missable, self.absent_pass)
         if key not in self._cache:
             tm_rel = np.full_like(track_marker, -1)
             for m in related:
@@ -797,7 +821,8 @@ class _Matcher:
         # A variable marker may always be absent (trials often lack wands); bony markers
         # only when nothing else fits.
         var_free = {i for i in free if var[i]}
-        miss_cost = np.where(var, o.missing_penalty_variable, o.missing_penalty)
+        miss_cost = np.where(var, o.missing_penalty_variable,
+                             o.absent_penalty if self.absent_pass else o.missing_penalty)
         # A two-marker segment may keep one marker alone when the other is absent from the
         # trial (a thigh without its wand, or without its knee): otherwise the nearest rigid
         # neighbour (the shank's SHN, the thigh's THI) stands in for the absent one, and the
@@ -810,6 +835,10 @@ class _Matcher:
             # and those shared with the parent that the parent left out (likely absent).
             shared = {self.ms.index(m) for m in self.ms.segment(seg_name).shared}
             first_set = first_set | {i for i in free if int(midx[i]) in also_missable or int(midx[i]) in shared}
+            if self.absent_pass:
+                # Second pass: any one marker may be absent from the trial (a pelvis or
+                # shoulder marker that fell off), at a higher price than a variable one.
+                first_set = set(free)
         plans = [(first_missing, first_set)] + [(k, set(free)) for k in range(0, max_missing + 1)]
         for allow_missing, missable in plans:
             if root and not anchors:
@@ -949,7 +978,8 @@ class _Matcher:
         """
         o = self.o
         keys, a_all = _hyp_array(hyps)
-        pen = np.array([o.missing_penalty_variable if var[i] else o.missing_penalty for i in keys])
+        bony_pen = o.absent_penalty if self.absent_pass else o.missing_penalty
+        pen = np.array([o.missing_penalty_variable if var[i] else bony_pen for i in keys])
         missing_all = ((a_all == -1) * pen).sum(axis=1)
         assigned = a_all >= 0
         if len(keys) == 2:
@@ -1061,7 +1091,25 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     scale0 = float(np.clip(scale0, *opts.scale_range)) if np.isfinite(scale0) else None
     mt.scale0 = scale0
     state = (np.full(n_tr, -1), np.zeros(n_tr), np.full(ms.n_markers, -1), scale0)
-    total, state, segs = _solve(mt, template, ms.root.name, state, 0)
+    state0 = state
+    total, state, segs = _solve(mt, template, ms.root.name, state0, 0)
+    if opts.absent_pass and (state[2][template.present & ~mt.variable] < 0).any():
+        # A bony marker found no track: it may be absent from the trial, and then the first
+        # pass, which leaves a bony marker out only when nothing else fits, has often put
+        # another point in its place and shifted the labels around it (a pelvis without LFWT
+        # matched on the shoulders and head). Search again with any one marker of a segment
+        # allowed absent, and keep that labeling when it is clearly cheaper: a template that
+        # fits poorly (a built-in one on an unusual head) also saves a little by leaving out
+        # a marker that is there (19-21 on two Plug-in Gait trials, 47-185 with a marker absent).
+        shape_weight = mt.shape_weight
+        mt.shape_weight, mt.absent_pass = opts.shape_weight, True
+        got = _solve(mt, template, ms.root.name, state0, 0)
+        mt.absent_pass = False
+        if got is not None and got[0] < total - opts.absent_gain:
+            log.debug("articulated matching: second pass with absent markers %.2f -> %.2f", total, got[0])
+            total, state, segs = got
+        else:
+            mt.shape_weight = shape_weight
     state, segs = _order_repair(mt, template, state, segs)
     state, segs = _mirror_repair(mt, template, state, segs)
     tm, tc, mk, scale = state

@@ -54,8 +54,11 @@ def test_marker_absent_from_calibration_window_lends_its_label_to_nobody():
 
 # A thigh without its THI keeps its knee alone (without its KNE, its THI); before, the left
 # leg took the complete right leg and the right thigh the left shank's SHN (67.6 % correct,
-# 32 % false with LTHI absent; 84.8 % and 6.7 % with LKNE absent).
-@pytest.mark.parametrize("gone_marker", ["LTHI", "RTHI", "LKNE"])
+# 32 % false with LTHI absent; 84.8 % and 6.7 % with LKNE absent). Without a bony marker of
+# the pelvis, thorax or shoulder the first pass puts other points in its place (LFWT absent:
+# the pelvis matched on the shoulders and head, 0 % correct, 80 % false; STRN 49.5 % / 42 %;
+# LSHO 74.6 % / 15 %); the second pass, with one marker per segment allowed absent, does not.
+@pytest.mark.parametrize("gone_marker", ["LTHI", "RTHI", "LKNE", "LFWT", "STRN", "LSHO"])
 def test_ghosts_and_zero_gaps_and_missing_marker_stay_unlabeled(gone_marker):
     tr = _trial(5)
     ms = builtin_marker_set("cmu41")
