@@ -398,6 +398,21 @@ def test_marker_hidden_during_calibration_is_found_when_it_shows_up(template, tr
     assert ((run.got[after] >= 0) & (run.got[after] != np.arange(M))).sum() == 0
 
 
+@pytest.mark.parametrize("gone", ["LFWT", "LTHI"])
+def test_marker_absent_from_the_whole_stream_takes_nobody_else(template, trial, gone):
+    # A marker that fell off before the session: the calibration labels the others, and the
+    # absent one's label goes to no other point. Before the matching's second pass (LFWT) and
+    # the thigh kept with its knee alone (LTHI): 0 % correct / 67.5 % false, 67.5 % / 32.5 %.
+    k = template.markers.index(gone)
+    p = trial.points_mm[: int(14 * RATE)].copy()
+    p[:, k] = np.nan
+    lab = LiveLabeler(template, background=False)
+    run = stream(lab, p, np.arange(M), rng=np.random.default_rng(7))
+    assert run.labeling.any(), "no calibration within 14 s"
+    correct, false = run.rates()
+    assert correct >= 0.99 and false <= 0.001, (correct, false)
+
+
 def _calibrate_on(lab, trial, *, max_frames):
     f = 0
     while lab.state == "calibrating" and f < max_frames:
