@@ -648,11 +648,10 @@ class _Matcher:
             drops += [i for i in free if not var[i] and (missable is None or i in missable)]
         for drop in drops:
             pts = [i for i in free if i != drop]
-            out += self._root_search_base(sm, var, tol, pts, allow_missing - (drop is not None),
-                                          missable, o.max_hypotheses_root - len(out),
-                                          {} if drop is None else {drop: -1})
-            if len(out) >= o.max_hypotheses_root:
-                break
+            got = self._root_search_base(sm, var, tol, pts, allow_missing - (drop is not None),
+                                         missable, o.max_hypotheses_root,
+                                         {} if drop is None else {drop: -1})
+            out += got
         return out
 
     def _root_search_base(self, sm, var, tol, pts, allow_missing, missable, limit, fixed):
@@ -1001,6 +1000,19 @@ class _Matcher:
                 pre.append((float(base[a] + proxy[a]), float(base[a]), idx, a, hyps[row]))
         pre.sort(key=lambda z: z[0])
         keep = pre[:o.full_score_root if root else o.full_score]
+        if root and self.absent_pass:
+            # The prefilter cannot see the whole-body fit, which is what tells a pelvis without
+            # one of its markers from four points of a forearm: every pattern of absent markers
+            # gets some full scorings of its own.
+            seen = {id(it) for it in keep}
+            per = {}
+            for it in pre:
+                lst = per.setdefault(it[2], [])
+                if len(lst) < o.full_score_root // 8:
+                    lst.append(it)
+                    if id(it) not in seen:
+                        keep.append(it)
+                        seen.add(id(it))
         groups2 = {}
         for item in keep:
             groups2.setdefault(item[2], []).append(item)
