@@ -99,7 +99,7 @@ class MatchOptions:
         Score per bony / variable template marker left unmatched; score of a
         segment that cannot be matched at all.
     absent_pass, absent_penalty, absent_gain : bool, float, float
-        When the matching leaves a marker without a track, search again with
+        When the matching leaves a bony marker without a track, search again with
         any one marker per segment allowed absent from the trial, at
         ``absent_penalty`` per bony marker, and keep that labeling when its
         total score is lower by more than ``absent_gain``.
@@ -648,19 +648,17 @@ class _Matcher:
             drops += [i for i in free if not var[i] and (missable is None or i in missable)]
         for drop in drops:
             pts = [i for i in free if i != drop]
-            got = self._root_search_base(sm, var, tol, pts, allow_missing - (drop is not None),
-                                         missable, o.max_hypotheses_root,
-                                         {} if drop is None else {drop: -1})
-            out += got
+            out += self._root_search_base(sm, var, tol, pts, allow_missing - (drop is not None), missable,
+                                          {} if drop is None else {drop: -1})
         return out
 
-    def _root_search_base(self, sm, var, tol, pts, allow_missing, missable, limit, fixed):
+    def _root_search_base(self, sm, var, tol, pts, allow_missing, missable, fixed):
         o = self.o
         shape = sm.shape_mm
         bony = [i for i in pts if not var[i]]
         dt = np.linalg.norm(shape[:, None] - shape[None], axis=-1)
         pairs_t = [(a, b) for ai, a in enumerate(bony) for b in bony[ai + 1:]]
-        if not pairs_t or limit <= 0:
+        if not pairs_t:
             return []
         a0, b0 = max(pairs_t, key=lambda ab: dt[ab[0], ab[1]])
         rt = o.root_ratio_tol_internal
@@ -670,6 +668,7 @@ class _Matcher:
         rest = [i for i in pts if i not in (a0, b0)]
         rest.sort(key=lambda i: (var[i], -dt[i, a0] - dt[i, b0]))
         out = []
+        limit = o.max_hypotheses_root
         for j, k in cand_pairs:
             if len(out) >= limit:
                 break
@@ -1126,8 +1125,6 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     state, segs = _mirror_repair(mt, template, state, segs)
     tm, tc, mk, scale = state
     _fill_by_elimination(mt, template, tm, tc, mk)
-    order = {s.name: k for k, s in enumerate(ms.segments)}
-    segs.sort(key=lambda r: order[r.name])
     log.debug("articulated matching: total score %.2f", total)
     return ArticulatedMatch(track_marker=tm, track_confidence=tc, segments=segs, scale=scale or 1.0,
                             score=float(total))
@@ -1354,6 +1351,12 @@ def _set_mirror_refs(mt, ms, seg_name, mk):
             mt.mirror_ref[s] = ref
 
 
+def _in_order(ms, by_name):
+    """Segment matches in the marker set's propagation order."""
+    order = {s.name: k for k, s in enumerate(ms.segments)}
+    return sorted(by_name.values(), key=lambda r: order[r.name])
+
+
 def _order_repair(mt, template, state, segs):
     """Solve each left/right pair of limbs again, the right side first, and keep the cheaper.
 
@@ -1387,8 +1390,7 @@ def _order_repair(mt, template, state, segs):
                 state = st
                 for r in new_segs:
                     by_name[r.name] = r
-    order = {s.name: k for k, s in enumerate(ms.segments)}
-    return state, sorted(by_name.values(), key=lambda r: order[r.name])
+    return state, _in_order(ms, by_name)
 
 
 def _mirror_repair(mt, template, state, segs):
@@ -1423,5 +1425,4 @@ def _mirror_repair(mt, template, state, segs):
             state = best[1]
             for r in best[2]:
                 by_name[r.name] = r
-    order = {s.name: k for k, s in enumerate(ms.segments)}
-    return state, sorted(by_name.values(), key=lambda r: order[r.name])
+    return state, _in_order(ms, by_name)
