@@ -103,6 +103,11 @@ class MatchOptions:
         any one marker per segment allowed absent from the trial, at
         ``absent_penalty`` per bony marker, and keep that labeling when its
         total score is lower by more than ``absent_gain``.
+    turn_penalty, max_turn_deg : float
+        Score added to a trunk segment hypothesis (no left/right twin: thorax,
+        head) whose orientation relative to its context segment is more than
+        ``max_turn_deg`` (median over the sample frames) from the template's:
+        a thorax cannot face backwards on its pelvis.
     lone_penalty : float
         Added when a two-marker segment keeps only one (its bony marker, the
         variable one absent from the trial): one point gives the segment
@@ -185,6 +190,8 @@ class MatchOptions:
     missing_penalty: float = 6.0
     missing_penalty_variable: float = 6.0
     lone_penalty: float = 4.0
+    turn_penalty: float = 20.0
+    max_turn_deg: float = 100.0
     absent_pass: bool = True
     absent_penalty: float = 12.0
     absent_gain: float = 30.0
@@ -317,6 +324,7 @@ class _Matcher:
         self._unlabeled_mask = None   # (n_tracks,) bool: tracks unlabeled in the current match
         self.missing_cover = None     # (n_tracks,) fraction of the window a track is not seen
         self.absent_pass = False      # any one marker of a segment may be absent (see match_articulated)
+        self._turn = None             # (context rotations, template relative rotation): see _turn_costs
 
     # ---- poses of labeled segments -----------------------------------------
     def segment_frames(self, seg_name, marker_track, scale):
@@ -793,12 +801,20 @@ class _Matcher:
         if pool.size == 0:
             return fail
         ctx = self.segment_frames(sm.context, marker_track, scale) if (sm.context and not root) else None
+        ctx_name = sm.context
         place_model = sm
         if ctx is None and not root:
             # The context segment is not (fully) labeled: fall back to the root frame and the
             # whole-body placements, so that an unanchored segment cannot land anywhere.
             ctx = self.segment_frames(self.ms.root.name, marker_track, scale)
+            ctx_name = self.ms.root.name
             place_model = self._body_placement(midx)
+        # Trunk segments (no left/right twin: thorax, head) cannot turn round on their context.
+        self._turn = None
+        if ctx is not None and not root and mirror_name(seg_name) is None and o.turn_penalty:
+            q_t = self._template_turn(seg_name, ctx_name)
+            if q_t is not None:
+                self._turn = (ctx[0], q_t)
         place = np.zeros((len(midx), self.n_tracks))
         cands = {}
         if ctx is not None:
@@ -968,6 +984,37 @@ class _Matcher:
             proxy = np.zeros(h)
         return total, proxy
 
+    def _template_turn(self, seg_name, ctx_name):
+        """(3, 3) rotation of a segment's shape frame in its context segment's, in the template
+        (both shapes fitted onto the template's mean body), or None."""
+        key = ("turn", seg_name, ctx_name)
+        if key not in self._frames_cache:
+            out = None
+            rots = []
+            for name in (ctx_name, seg_name):
+                sm = self.t.segments[name]
+                idx = np.array(self.ms.segment_indices(name))
+                ok = sm.present & ~np.isnan(self.t.body_mean_mm[idx, 0])
+                if ok.sum() < 3:
+                    break
+                r, _, _, _ = fit_transform(sm.shape_mm[ok], self.t.body_mean_mm[idx[ok]], scale=True,
+                                           compute_rms=False)
+                rots.append(r)
+            if len(rots) == 2 and np.isfinite(rots[0]).all() and np.isfinite(rots[1]).all():
+                out = rots[0].T @ rots[1]
+            self._frames_cache[key] = out
+        return self._frames_cache[key]
+
+    def _turn_costs(self, r_h):
+        """(H,) cost of H segment hypotheses (per-frame rotations (H, n_s, 3, 3)) turned round on
+        their context beyond ``max_turn_deg`` from the template's relative orientation."""
+        r_ctx, q_t = self._turn
+        q = np.matmul(np.swapaxes(r_ctx, -1, -2)[None], r_h)                 # (H, n_s, 3, 3)
+        cos = (np.einsum("ij,hfij->hf", q_t, q) - 1.0) / 2.0
+        with np.errstate(invalid="ignore"):
+            ang = np.degrees(np.arccos(np.clip(nanmedian(cos, axis=1), -1.0, 1.0)))
+        return np.where(ang > self.o.max_turn_deg, self.o.turn_penalty, 0.0)
+
     def _score_hyps(self, sm, var, hyps, place, anchor_tracks, scale, parent_c, root):
         """Score hypotheses (batched per template subset). Returns sorted (total, shape, h).
 
@@ -1021,6 +1068,8 @@ class _Matcher:
             trs = np.array([[it[4][i] for i in idx_l] for it in items], dtype=int)
             w = np.where(var[idx_l], o.variable_weight, 1.0)
             shape_c, side_c, fits = self._shape_costs(sm, idx_l, trs, w, scale, parent_c)
+            if self._turn is not None and fits is not None and not root:
+                shape_c = shape_c + self._turn_costs(fits[0])
             # The similarity fit has its own scale (two bony markers always fit exactly);
             # the distances at the subject's scale (the prefilter's proxy) count too.
             total = np.array([it[0] for it in items]) + shape_c + side_c

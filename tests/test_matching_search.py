@@ -78,3 +78,27 @@ def test_best_first_keeps_anchors_and_missable_set():
         for i in (1, 2):
             if h[i] >= 0:
                 assert h[i] != 5 and allowed_a[(i, 0)][h[i], 5]
+
+
+def _rot_z(deg):
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+
+
+def test_trunk_segment_turned_round_on_its_context_pays():
+    """_turn_costs: a thorax hypothesis facing backwards on its pelvis (the median over frames
+    more than max_turn_deg from the template's relative orientation) pays turn_penalty; a twist
+    of the trunk, or one frame turned round among many, does not."""
+    o = MatchOptions()
+    n_s = 9
+    r_ctx = np.broadcast_to(_rot_z(30.0), (n_s, 3, 3))           # the pelvis, turned 30 degrees
+    q_t = _rot_z(5.0)                                            # the template's thorax on its pelvis
+    me = SimpleNamespace(o=o, _turn=(r_ctx, q_t))
+
+    def hyp(rel_deg, n_odd=0, odd_deg=0.0):
+        rel = [_rot_z(30.0) @ q_t @ _rot_z(rel_deg)] * (n_s - n_odd) + [_rot_z(30.0) @ q_t @ _rot_z(odd_deg)] * n_odd
+        return np.array(rel)
+
+    r_h = np.stack([hyp(0.0), hyp(40.0), hyp(-70.0), hyp(180.0), hyp(120.0), hyp(10.0, n_odd=3, odd_deg=180.0)])
+    got = _Matcher._turn_costs(me, r_h)
+    assert got.tolist() == [0.0, 0.0, 0.0, o.turn_penalty, o.turn_penalty, 0.0]
