@@ -189,7 +189,7 @@ class MatchOptions:
     reach_weight: float = 1.0
     missing_penalty: float = 6.0
     missing_penalty_variable: float = 6.0
-    lone_penalty: float = 4.0
+    lone_penalty: float = 3.0
     turn_penalty: float = 20.0
     max_turn_deg: float = 100.0
     absent_pass: bool = True
