@@ -1442,6 +1442,13 @@ def _order_repair(mt, template, state, segs):
     return state, _in_order(ms, by_name)
 
 
+def _bony_left_out(mt, template, seg_names, mk) -> bool:
+    """Whether a bony marker of these segments, present in the template, has no track."""
+    ms = template.marker_set
+    idx = sorted({m for s in seg_names for m in ms.segment_indices(s)})
+    return any(mk[m] < 0 and template.present[m] and not mt.variable[m] for m in idx)
+
+
 def _mirror_repair(mt, template, state, segs):
     """Re-solve a limb whose labeling disagrees with its mirror image (see MatchOptions.mirror_check)."""
     ms = template.marker_set
@@ -1452,6 +1459,10 @@ def _mirror_repair(mt, template, state, segs):
         if d0 <= mt.o.mirror_check:
             continue
         sub_a, sub_b = _subtree(ms, seg_a), _subtree(ms, seg_b)
+        if _bony_left_out(mt, template, sub_a + sub_b, mk):
+            # A side without one of its markers (absent from the trial) is no reference for
+            # the other: re-solving the complete side to agree with it shifts its labels.
+            continue
         base = sum(by_name[s].score for s in sub_a + sub_b if s in by_name)
         options = [(base + mt.o.mirror_weight * d0, state, [by_name[s] for s in sub_a + sub_b if s in by_name])]
         for redo, keep in ((seg_a, sub_b), (seg_b, sub_a)):
