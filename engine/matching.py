@@ -325,6 +325,7 @@ class _Matcher:
         self.missing_cover = None     # (n_tracks,) fraction of the window a track is not seen
         self.absent_pass = False      # any one marker of a segment may be absent (see match_articulated)
         self._turn = None             # (context rotations, template relative rotation): see _turn_costs
+        self._template_turns = {}     # (segment, context) -> _template_turn
 
     # ---- poses of labeled segments -----------------------------------------
     def segment_frames(self, seg_name, marker_track, scale):
@@ -987,8 +988,8 @@ class _Matcher:
     def _template_turn(self, seg_name, ctx_name):
         """(3, 3) rotation of a segment's shape frame in its context segment's, in the template
         (both shapes fitted onto the template's mean body), or None."""
-        key = ("turn", seg_name, ctx_name)
-        if key not in self._frames_cache:
+        key = (seg_name, ctx_name)
+        if key not in self._template_turns:
             out = None
             rots = []
             for name in (ctx_name, seg_name):
@@ -1002,8 +1003,8 @@ class _Matcher:
                 rots.append(r)
             if len(rots) == 2 and np.isfinite(rots[0]).all() and np.isfinite(rots[1]).all():
                 out = rots[0].T @ rots[1]
-            self._frames_cache[key] = out
-        return self._frames_cache[key]
+            self._template_turns[key] = out
+        return self._template_turns[key]
 
     def _turn_costs(self, r_h):
         """(H,) cost of H segment hypotheses (per-frame rotations (H, n_s, 3, 3)) turned round on
@@ -1068,7 +1069,7 @@ class _Matcher:
             trs = np.array([[it[4][i] for i in idx_l] for it in items], dtype=int)
             w = np.where(var[idx_l], o.variable_weight, 1.0)
             shape_c, side_c, fits = self._shape_costs(sm, idx_l, trs, w, scale, parent_c)
-            if self._turn is not None and fits is not None and not root:
+            if self._turn is not None and fits is not None:
                 shape_c = shape_c + self._turn_costs(fits[0])
             # The similarity fit has its own scale (two bony markers always fit exactly);
             # the distances at the subject's scale (the prefilter's proxy) count too.
@@ -1153,7 +1154,7 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     state = (np.full(n_tr, -1), np.zeros(n_tr), np.full(ms.n_markers, -1), scale0)
     state0 = state
     total, state, segs = _solve(mt, template, ms.root.name, state0, 0)
-    if opts.absent_pass and (state[2][template.present & ~mt.variable] < 0).any():
+    if opts.absent_pass and _bony_left_out(mt, template, state[2]):
         # A bony marker found no track: it may be absent from the trial, and then the first
         # pass, which leaves a bony marker out only when nothing else fits, has often put
         # another point in its place and shifted the labels around it (a pelvis without LFWT
@@ -1442,11 +1443,16 @@ def _order_repair(mt, template, state, segs):
     return state, _in_order(ms, by_name)
 
 
-def _bony_left_out(mt, template, seg_names, mk) -> bool:
-    """Whether a bony marker of these segments, present in the template, has no track."""
-    ms = template.marker_set
-    idx = sorted({m for s in seg_names for m in ms.segment_indices(s)})
-    return any(mk[m] < 0 and template.present[m] and not mt.variable[m] for m in idx)
+def _bony_left_out(mt, template, mk, seg_names=None) -> bool:
+    """Whether a bony marker (of these segments; None: of any), present in the template,
+    has no track in the labeling mk (marker -> track)."""
+    bony = template.present & ~mt.variable
+    if seg_names is not None:
+        ms = template.marker_set
+        mine = np.zeros_like(bony)
+        mine[[m for s in seg_names for m in ms.segment_indices(s)]] = True
+        bony &= mine
+    return bool((np.asarray(mk)[bony] < 0).any())
 
 
 def _mirror_repair(mt, template, state, segs):
@@ -1459,7 +1465,7 @@ def _mirror_repair(mt, template, state, segs):
         if d0 <= mt.o.mirror_check:
             continue
         sub_a, sub_b = _subtree(ms, seg_a), _subtree(ms, seg_b)
-        if _bony_left_out(mt, template, sub_a + sub_b, mk):
+        if _bony_left_out(mt, template, mk, sub_a + sub_b):
             # A side without one of its markers (absent from the trial) is no reference for
             # the other: re-solving the complete side to agree with it shifts its labels.
             continue
