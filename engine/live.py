@@ -815,6 +815,8 @@ class _Reidentifier:
         self.max_hyps = max_hyps
         self.keep_hyps = keep_hyps
         self.m = pred.m
+        self.n_near = 6
+        self.pair_rel = 0.04
         groups = []
         for g, shape in pred.groups:
             sg = self.sigma[np.ix_(g, g)]
@@ -829,7 +831,10 @@ class _Reidentifier:
         """Point tuples of x matching a rigid group (marker indices g, shape (len(g), 3))."""
         n = x.shape[0]
         mu = np.linalg.norm(shape[:, None] - shape[None], axis=-1)
-        tol = np.minimum(3.0 * self.sigma[np.ix_(g, g)] + 6.0, 25.0)
+        # Skin moves with the joints: a pose the calibration did not show (a trial's first
+        # frames) can stretch a long pair by 10 mm more than its std says (the elbow marker
+        # to the wrist); the shape fit below has the last word.
+        tol = np.minimum(3.0 * self.sigma[np.ix_(g, g)] + 6.0 + self.pair_rel * mu, 25.0)
         a01 = np.abs(d - mu[0, 1]) <= tol[0, 1]
         np.fill_diagonal(a01, False)
         i0, i1 = np.nonzero(a01)
@@ -915,6 +920,22 @@ class _Reidentifier:
             used[free[jq[j]]] = True
         return mr
 
+    def _shape_ok(self, mr, x):
+        """(m,) bool: markers of a rigid group labeled in full whose points fit its shape."""
+        ok = np.zeros(self.m, dtype=bool)
+        for g, shape, smax in self.groups:
+            rows = mr[np.asarray(g, dtype=np.intp)]
+            if (rows < 0).any():
+                continue
+            dst = x[rows][None]
+            src = shape[None]
+            r, cs, cd, _ = _kabsch(src, dst, np.ones(dst.shape[:2]))
+            fit = np.einsum("bij,bkj->bki", r, src - cs[:, None]) + cd[:, None]
+            rms = float(np.sqrt(((fit - dst) ** 2).sum(-1).mean()))
+            if rms <= 2.0 * smax + 5.0:
+                ok[np.asarray(g, dtype=np.intp)] = True
+        return ok
+
     def _verify(self, mr, x):
         """Drop labels that do not fit their partners; returns the kept labels."""
         pred = self.pred
@@ -929,6 +950,11 @@ class _Reidentifier:
             p = pred.predict(pos_ext, mk)
             e = np.linalg.norm(p - pos_ext[mk], axis=1)
             bad = mk[np.isfinite(e) & (e > 1.5 * self.gate[mk])]
+            if bad.size:
+                # A prediction from partners across a joint is off in a pose the calibration
+                # did not show (the elbow at a new angle: 80 mm); a marker whose whole rigid
+                # group is labeled and fits the group's shape is right all the same.
+                bad = bad[~self._shape_ok(mr, x)[bad]]
             if bad.size == 0:
                 break
             mr = mr.copy()
@@ -953,6 +979,18 @@ class _Reidentifier:
                 ok = np.isfinite(mu) & np.isfinite(sg) & (sg <= 60.0)
                 if ok.sum() < 3:
                     continue
+                # Judged by the markers it shares with the labeling when it has some (a forearm
+                # on the elbow marker the upper arm found: the group's shape ties the rest to
+                # it), else by its nearest neighbours in the body (the labeled markers whose
+                # distances to it vary least), not by all: distances to far segments depend on
+                # a pose the calibration may not have shown (a trial's first frames: a hand 8
+                # stds from where the window saw it relative to the shoulder).
+                anchored = np.isin(lab, g[~new])
+                if anchored.any() and (ok & anchored[None]).any():
+                    ok &= anchored[None]
+                else:
+                    near = np.sort(np.where(ok, sg, np.inf).min(axis=0))
+                    ok &= sg <= near[min(self.n_near, near.size) - 1]
                 z = np.abs(d[np.ix_(rn, mr[lab])] - mu) / (3.0 * np.where(ok, sg, 1.0) + 15.0)
                 frac = float((z[ok] <= 1.0).mean())
                 key = (frac, int(ok.sum()))

@@ -80,6 +80,24 @@ def test_resume_in_an_unseen_pose_labels_the_whole_body_within_a_sixth_of_a_seco
     assert false <= 0.005, false
 
 
+
+def test_resume_at_the_trial_start_labels_the_whole_body_in_its_first_frame(template, trial, saved):
+    """The first frames of cmu_02_05, which the calibration window (chosen by the labeler
+    from the first 10 s) did not cover: the left hand is 8 stds from where the window saw it
+    relative to the shoulder, the elbow marker 10 mm farther from the wrist than its 1 mm std
+    allows, and predictions across the elbow and knee are off by 50-80 mm. The single-frame
+    re-identification still labels every marker at once: a segment found on a marker the
+    labeling already has is judged by that marker and its own shape, and a marker whose
+    whole rigid group fits the group's shape is kept. (Before, both forearms and hands waited
+    13 frames for the relabeling of the recent tracks -- 44-60 frames in the daemon, where
+    that job runs in a worker while the stream goes on.)"""
+    points, truth, rate = trial
+    lab = LiveLabeler.from_state_dict(template, saved, background=False)
+    got, vis = _push(lab, points, truth, rate, 0, 60, np.random.default_rng(13))
+    ok = (got == np.arange(M)) | ~vis
+    bad = {template.markers[k]: np.flatnonzero(~ok[:, k])[:5].tolist() for k in range(M) if not ok[:, k].all()}
+    assert ok[1:].all(), f"markers not labeled right (frames): {bad}"
+
 class _LateExecutor:
     """Runs each job at once but reports it done only some frames later (``tick`` per
     frame): calibrations after ``calibration_frames``, other jobs after 10, as a worker
