@@ -54,6 +54,7 @@ concession to the daemon is the optional worker thread for calibration.
 from __future__ import annotations
 
 import functools
+import itertools
 import logging
 import math
 import threading
@@ -815,8 +816,8 @@ class _Reidentifier:
         self.max_hyps = max_hyps
         self.keep_hyps = keep_hyps
         self.m = pred.m
-        self.n_near = 6
         self.pair_rel = 0.04
+        self._perm_cache: dict[int, np.ndarray] = {}
         groups = []
         for g, shape in pred.groups:
             sg = self.sigma[np.ix_(g, g)]
@@ -920,21 +921,32 @@ class _Reidentifier:
             used[free[jq[j]]] = True
         return mr
 
-    def _shape_ok(self, mr, x):
-        """(m,) bool: markers of a rigid group labeled in full whose points fit its shape."""
+    def _shape_ok(self, mr, x, markers):
+        """(m,) bool: which of ``markers`` belong to a rigid group labeled in full whose
+        points fit the group's shape in that order only (a foot turned end for end fits its
+        near-symmetric shape too: such a group proves nothing)."""
         ok = np.zeros(self.m, dtype=bool)
         for g, shape, smax in self.groups:
-            rows = mr[np.asarray(g, dtype=np.intp)]
-            if (rows < 0).any():
+            ga = np.asarray(g, dtype=np.intp)
+            rows = mr[ga]
+            if (rows < 0).any() or not np.isin(ga, markers).any():
                 continue
-            dst = x[rows][None]
-            src = shape[None]
+            perms = self._perms(len(ga))
+            dst = x[rows][perms]                                  # (P, k, 3), identity first
+            src = np.ascontiguousarray(np.broadcast_to(shape, dst.shape))
             r, cs, cd, _ = _kabsch(src, dst, np.ones(dst.shape[:2]))
             fit = np.einsum("bij,bkj->bki", r, src - cs[:, None]) + cd[:, None]
-            rms = float(np.sqrt(((fit - dst) ** 2).sum(-1).mean()))
-            if rms <= 2.0 * smax + 5.0:
-                ok[np.asarray(g, dtype=np.intp)] = True
+            rms = np.sqrt(((fit - dst) ** 2).sum(-1).mean(-1))
+            tol = 2.0 * smax + 5.0
+            if rms[0] <= tol and not (rms[1:] <= tol).any():
+                ok[ga] = True
         return ok
+
+    def _perms(self, k):
+        """(k!, k) every order of k items, the identity first (cached)."""
+        if k not in self._perm_cache:
+            self._perm_cache[k] = np.array(list(itertools.permutations(range(k))), dtype=np.intp)
+        return self._perm_cache[k]
 
     def _verify(self, mr, x):
         """Drop labels that do not fit their partners; returns the kept labels."""
@@ -954,7 +966,7 @@ class _Reidentifier:
                 # A prediction from partners across a joint is off in a pose the calibration
                 # did not show (the elbow at a new angle: 80 mm); a marker whose whole rigid
                 # group is labeled and fits the group's shape is right all the same.
-                bad = bad[~self._shape_ok(mr, x)[bad]]
+                bad = bad[~self._shape_ok(mr, x, bad)[bad]]
             if bad.size == 0:
                 break
             mr = mr.copy()
@@ -979,18 +991,15 @@ class _Reidentifier:
                 ok = np.isfinite(mu) & np.isfinite(sg) & (sg <= 60.0)
                 if ok.sum() < 3:
                     continue
-                # Judged by the markers it shares with the labeling when it has some (a forearm
-                # on the elbow marker the upper arm found: the group's shape ties the rest to
-                # it), else by its nearest neighbours in the body (the labeled markers whose
-                # distances to it vary least), not by all: distances to far segments depend on
-                # a pose the calibration may not have shown (a trial's first frames: a hand 8
-                # stds from where the window saw it relative to the shoulder).
+                # A hypothesis that shares markers with the labeling (a forearm on the elbow
+                # marker the upper arm found) is judged by those: the group's shape ties the
+                # rest to them, and distances to far segments depend on a pose the calibration
+                # may not have shown (a trial's first frames: a hand 8 stds from where the
+                # window saw it relative to the shoulder). One that shares none is judged by
+                # the whole body (a foot turned end for end fits its own shape).
                 anchored = np.isin(lab, g[~new])
-                if anchored.any() and (ok & anchored[None]).any():
+                if (ok & anchored[None]).any():
                     ok &= anchored[None]
-                else:
-                    near = np.sort(np.where(ok, sg, np.inf).min(axis=0))
-                    ok &= sg <= near[min(self.n_near, near.size) - 1]
                 z = np.abs(d[np.ix_(rn, mr[lab])] - mu) / (3.0 * np.where(ok, sg, 1.0) + 15.0)
                 frac = float((z[ok] <= 1.0).mean())
                 key = (frac, int(ok.sum()))

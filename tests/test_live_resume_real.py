@@ -98,6 +98,37 @@ def test_resume_at_the_trial_start_labels_the_whole_body_in_its_first_frame(temp
     bad = {template.markers[k]: np.flatnonzero(~ok[:, k])[:5].tolist() for k in range(M) if not ok[:, k].all()}
     assert ok[1:].all(), f"markers not labeled right (frames): {bad}"
 
+
+@pytest.fixture(scope="module")
+def saved_06(template):
+    tr = read_c3d(shared_path("cmu_06_01_probable.c3d"))
+    truth = np.array([template.markers.index(n) if n in template.markers else -1 for n in tr.names])
+    lab = LiveLabeler(template, background=False)
+    _push(lab, tr.points_mm, truth, tr.rate_hz, 0, tr.points_mm.shape[0], np.random.default_rng(0))
+    if lab.state == "calibrating":
+        pytest.fail("cmu_06_01_probable: no calibration over the trial")
+    return lab.state_dict(), (tr.points_mm, truth, tr.rate_hz)
+
+
+@pytest.mark.parametrize("start", [0, 60, 180, 420])
+def test_resume_in_another_subject_labels_at_once_and_never_turns_a_foot(template, saved_06, start):
+    """cmu_06_01_probable (another subject, a shorter trial) resumed at several frames: the
+    whole body labeled within 2 frames, nothing false. Measured: from frame 0, 1, 1, 0 (13, 13,
+    7, 13 before the re-identification judged anchored segments by their anchors). At frame
+    180 the right foot's four points also fit the foot's shape turned end for end (ankle on
+    MT5, heel on toe): keeping a marker because its whole group fits the group's shape is
+    only allowed when no other order of the same points fits, else that foot stayed turned
+    for good (240 false marker-frames of 240)."""
+    state, (points, truth, rate) = saved_06
+    lab = LiveLabeler.from_state_dict(template, state, background=False)
+    got, vis = _push(lab, points, truth, rate, start, start + 60, np.random.default_rng(start + 1))
+    ok = (got == np.arange(M)) | ~vis
+    false = (got >= 0) & (got != np.arange(M))
+    wrong = {template.markers[k]: int(false[:, k].sum()) for k in range(M) if false[:, k].any()}
+    assert not wrong, f"false marker-frames per marker: {wrong}"
+    full = np.flatnonzero(ok.all(axis=1))
+    assert full.size and full[0] <= 2, f"first fully labeled frame: {full[:1]} of {len(got)}"
+
 class _LateExecutor:
     """Runs each job at once but reports it done only some frames later (``tick`` per
     frame): calibrations after ``calibration_frames``, other jobs after 10, as a worker
