@@ -1166,6 +1166,8 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
         mt.shape_weight, mt.absent_pass = opts.shape_weight, True
         got = _solve(mt, template, ms.root.name, state0, 0)
         mt.absent_pass = False
+        log.debug("articulated matching: first pass %.2f, second pass (absent markers) %s", total,
+                  "none" if got is None else f"{got[0]:.2f}")
         if got is not None and got[0] < total - opts.absent_gain:
             log.debug("articulated matching: second pass with absent markers %.2f -> %.2f", total, got[0])
             total, state, segs = got
@@ -1305,6 +1307,10 @@ def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk):
     changed = True
     while changed:
         changed = False
+        wants = {}          # segment -> (its missing marker, the unlabeled tracks rigid with it)
+        unl = np.flatnonzero(tm < 0)
+        if unl.size == 0:
+            break
         for seg in ms.segments:
             sm = template.segments[seg.name]
             idx = np.array(ms.segment_indices(seg.name))
@@ -1312,15 +1318,21 @@ def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk):
             labeled = [mk[m] for m in idx if mk[m] >= 0]
             if len(missing) != 1 or len(labeled) < 2:
                 continue
-            unl = np.flatnonzero(tm < 0)
-            if unl.size == 0:
-                continue
             ok = np.all(mt.s[np.ix_(unl, labeled)] <= tol, axis=1)
-            cand = unl[ok]
-            if cand.size == 1:
-                m = missing[0]
-                mk[m], tm[cand[0]], tc[cand[0]] = cand[0], m, 0.5
-                changed = True
+            wants[seg.name] = (missing[0], set(unl[ok].tolist()))
+        for name, (m, cand) in wants.items():
+            # Only a variable marker: a bony one the matching left out was left out because
+            # its shape fits no track (absent from the trial), and a track rigid with the rest
+            # is then a neighbour's (the pelvis without RBWT took T10, which the thorax had left
+            # out). And only a track no other segment's missing marker could be.
+            if not mt.variable[m] or len(cand) != 1:
+                continue
+            (j,) = cand
+            if any(j in c for other, (_, c) in wants.items() if other != name):
+                continue
+            mk[m], tm[j], tc[j] = j, m, 0.5
+            changed = True
+            break
 
 
 def _mirror_pairs(ms):

@@ -71,13 +71,17 @@ CASES = [
 ]
 
 
-def run_case(marker_set, template_source, trial_name, *, seed=0, fragmented=True):
+def run_case(marker_set, template_source, trial_name, *, seed=0, fragmented=True, absent=()):
+    """Label a shared trial (labels hidden); ``absent``: markers removed from it first."""
     ms = builtin_marker_set(marker_set)
     tmpl = _template(marker_set, template_source)
     trial = read_c3d(shared_path(trial_name))
     usable = ~trial.is_model_output
     pts = trial.points_mm[:, usable]
     col_marker = truth_markers([n for n, u in zip(trial.names, usable) if u], ms)
+    if absent:
+        keep = ~np.isin(col_marker, [ms.index(m) for m in absent])
+        pts, col_marker = pts[:, keep], col_marker[keep]
     x, truth = unlabeled_input(pts, col_marker, rate_hz=trial.rate_hz, seed=seed, fragmented=fragmented)
     res = label_trial(x, tmpl, rate_hz=trial.rate_hz)
     return score(res.assignment, truth, x, ms), res
@@ -95,6 +99,31 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
     assert sc.correct >= CORRECT_MIN, msg
     assert sc.false <= FALSE_MAX, msg
 
+
+
+# Real trials with one marker removed entirely (template from another subject, fragmented).
+# Measured over 10 markers x 4 CMU trials: no false label in 14 of the 40 cases (11 before the
+# elimination change below); see README, Limitations, for the rest (C7, LSHO, LELB, ...).
+ABSENT_CASES = [
+    ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
+    ("cmu_07_12.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
+    ("cmu_07_01.c3d", "LKNE"),           # 97.5 % / 2.5 % before: LKNE on LTOE
+    ("cmu_06_01_probable.c3d", "LFWT"),
+    ("cmu_16_07.c3d", "LKNE"),
+]
+
+
+@pytest.mark.parametrize("trial_name, absent", ABSENT_CASES, ids=[f"{t}-{m}" for t, m in ABSENT_CASES])
+def test_real_trial_missing_a_marker_entirely(trial_name, absent):
+    """A marker absent from a whole real trial takes no other point, and the marker whose
+    point it would take keeps its own label. Before, the pelvis without RBWT was given T10's
+    track by elimination (the one unlabeled track rigid with the other pelvis markers, which
+    the thorax had left out): elimination now labels only variable markers (a bony marker the
+    matching left out fits no track), with a track no other segment's missing marker could be."""
+    sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
+    msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
+    assert sc.false == 0.0, msg
+    assert sc.correct >= 0.97, msg
 
 def test_model_build_keeps_extra_markers_not_model_points():
     """``model build`` keeps a trial's unlabeled extra markers as segment extras, never the
