@@ -1154,11 +1154,16 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     state = (np.full(n_tr, -1), np.zeros(n_tr), np.full(ms.n_markers, -1), scale0)
     state0 = state
     total, state, segs = _solve(mt, template, ms.root.name, state0, 0)
-    if opts.absent_pass and _bony_left_out(mt, template, state[2]):
-        # A bony marker found no track: it may be absent from the trial, and then the first
-        # pass, which leaves a bony marker out only when nothing else fits, has often put
-        # another point in its place and shifted the labels around it (a pelvis without LFWT
-        # matched on the shoulders and head). Search again with any one marker of a segment
+    left_out = template.present & (state[2] < 0)
+    log.debug("articulated matching: first pass leaves out %s", [ms.markers[m] for m in np.flatnonzero(left_out)])
+    if opts.absent_pass and (_bony_left_out(mt, template, state[2])
+                             or (left_out.any() and (state[0] < 0).any())):
+        # A bony marker found no track, or a variable one did while a track stays unlabeled:
+        # a marker may be absent from the trial, and then the first pass, which leaves a bony
+        # marker out only when nothing else fits, has often put another point in its place and
+        # shifted the labels around it (a pelvis without LFWT matched on the shoulders and
+        # head; a thorax without STRN turned round, both arms swapped, until a variable UPA or
+        # FIN was left without a point). Search again with any one marker of a segment
         # allowed absent, and keep that labeling when it is clearly cheaper: a template that
         # fits poorly (a built-in one on an unusual head) also saves a little by leaving out
         # a marker that is there (19-21 on two Plug-in Gait trials, 47-185 with a marker absent).

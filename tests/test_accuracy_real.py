@@ -102,12 +102,15 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 14 of the 40 cases (11 before the
-# elimination change below); see README, Limitations, for the rest (C7, LSHO, LELB, ...).
+# Measured over 10 markers x 4 CMU trials: no false label in 19 of the 40 cases (11 before the
+# elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
     ("cmu_07_12.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
     ("cmu_07_01.c3d", "LKNE"),           # 97.5 % / 2.5 % before: LKNE on LTOE
+    ("cmu_06_01_probable.c3d", "STRN"),  # 62.5 % / 35.0 % before: upper body turned round
+    ("cmu_16_07.c3d", "C7"),             # 89.9 % / 10.1 % before: head shifted
+    ("cmu_16_07.c3d", "LELB"),           # 87.5 % / 10.0 % before: left forearm and hand shifted
     ("cmu_06_01_probable.c3d", "LFWT"),
     ("cmu_16_07.c3d", "LKNE"),
 ]
@@ -119,7 +122,11 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     point it would take keeps its own label. Before, the pelvis without RBWT was given T10's
     track by elimination (the one unlabeled track rigid with the other pelvis markers, which
     the thorax had left out): elimination now labels only variable markers (a bony marker the
-    matching left out fits no track), with a track no other segment's missing marker could be."""
+    matching left out fits no track), with a track no other segment's missing marker could be.
+    And an absent bony marker's label often went to a neighbour whose own label moved on down
+    the limb, until a *variable* marker (UPA, FRM, FIN) was left without a point: the matching's
+    second pass (markers allowed absent) now also runs when a variable marker is left out while
+    a track stays unlabeled."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg
