@@ -1329,15 +1329,44 @@ def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk):
             # Only a variable marker: a bony one the matching left out was left out because
             # its shape fits no track (absent from the trial), and a track rigid with the rest
             # is then a neighbour's (the pelvis without RBWT took T10, which the thorax had left
-            # out). And only a track no other segment's missing marker could be.
+            # out). And not a track that is just as much another segment's only candidate
+            # (one among others there is fine: the forearm's FRM track, which the hand could
+            # also take, goes to the forearm, and the hand is left with its FIN).
             if not mt.variable[m] or len(cand) != 1:
                 continue
             (j,) = cand
-            if any(j in c for other, (_, c) in wants.items() if other != name):
-                continue
+            rivals = [other for other, (_, c) in wants.items() if other != name and c == {j}]
+            if rivals:
+                # The only candidate of two segments (the forearm's FRM and the hand's FIN when
+                # the finger's track is not in the window): the segment whose template puts its
+                # missing marker nearest the track has it, when clearly nearest.
+                err = {n: _placement_error(mt, template, n, wants[n][0], j, mk) for n in [name] + rivals}
+                best = min(err, key=err.get)
+                others = [e for n, e in err.items() if n != best]
+                if best != name or not err[best] < 0.5 * min(others):
+                    continue
             mk[m], tm[j], tc[j] = j, m, 0.5
             changed = True
             break
+
+
+def _placement_error(mt, template, seg_name, m, j, mk) -> float:
+    """Median distance (mm) of track j from where the segment's template puts marker m, the
+    template fitted (similarity) onto the segment's labeled markers in every sample frame;
+    inf when fewer than three are labeled."""
+    ms = template.marker_set
+    sm = template.segments[seg_name]
+    idx = list(ms.segment_indices(seg_name))
+    have = [a for a, k in enumerate(idx) if k != m and mk[k] >= 0 and sm.present[a]]
+    if len(have) < 3:
+        return np.inf
+    x = mt.x[:, [mk[idx[a]] for a in have]]
+    r, t, s, _ = fit_transform(np.broadcast_to(sm.shape_mm[have], x.shape), x, scale=True,
+                               compute_rms=False)
+    pred = apply_transform(r, t, s, sm.shape_mm[[idx.index(m)]])[:, 0]
+    d = np.linalg.norm(pred - mt.x[:, j], axis=-1)
+    d = d[np.isfinite(d)]
+    return float(np.median(d)) if d.size else np.inf
 
 
 def _mirror_pairs(ms):

@@ -157,3 +157,18 @@ def test_marker_seen_in_two_short_halves_is_labeled():
     # Without that step LFIN is never labeled.
     off = label_trial(pts, tmpl, rate_hz=tr.rate_hz, options=LabelOptions(late_tracks=False))
     assert score(off.assignment, truth, pts, ms).per_marker_missed.get("LFIN", 0) >= 0.9 * (n - (b - a))
+
+
+def test_elimination_gives_a_contested_track_to_the_segment_whose_template_places_it():
+    """A synthetic pig subject whose only unlabeled calibration track is LFRM's (LFIN's track is
+    not in the window): it is the only candidate both of the forearm, missing its FRM, and of
+    the hand, missing its FIN. It goes to the forearm, whose template (fitted on ELB, WRA, WRB)
+    puts FRM on it; the hand has too few labeled markers to place FIN. (Refusing a track two
+    segments want left LFRM unlabeled in every frame: 97.4 % correct.)"""
+    ms = builtin_marker_set("pig")
+    tr = generate_trial(marker_set="pig", motion="rom", duration_s=6.0, rate_hz=60.0, height_m=1.5,
+                        seed=40, noise_mm=0.5, soft_tissue_mm=1.0)
+    x, truth = unlabeled_input(tr.points_mm, np.arange(ms.n_markers), rate_hz=tr.rate_hz, seed=13)
+    res = label_trial(x, builtin_template("pig"), rate_hz=tr.rate_hz)
+    sc = score(res.assignment, truth, x, ms)
+    assert sc.false == 0.0 and sc.correct >= 0.995, f"{sc}; missed {sc.per_marker_missed}"
