@@ -1173,7 +1173,7 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
         mt.absent_pass = False
         log.debug("articulated matching: first pass %.2f, second pass (absent markers) %s", total,
                   "none" if got is None else f"{got[0]:.2f}")
-        if got is not None and got[0] < total - opts.absent_gain:
+        if got is not None and _second_pass_wins((total, state), got, opts):
             log.debug("articulated matching: second pass with absent markers %.2f -> %.2f", total, got[0])
             total, state, segs = got
         else:
@@ -1185,6 +1185,18 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     log.debug("articulated matching: total score %.2f", total)
     return ArticulatedMatch(track_marker=tm, track_confidence=tc, segments=segs, scale=scale or 1.0,
                             score=float(total))
+
+
+def _second_pass_wins(first, second, opts) -> bool:
+    """Whether the second pass's labeling (markers allowed absent) replaces the first's: when
+    clearly cheaper (``absent_gain``: a template that fits poorly also saves a little by
+    leaving out a marker that is there), or cheaper at all while labeling every track the
+    first pass labeled (then nothing there was left out: the first pass had put a point in
+    an absent marker's place and shifted the labels around it)."""
+    if second[0] < first[0] - opts.absent_gain:
+        return True
+    kept = set(np.flatnonzero(first[1][0] >= 0)) <= set(np.flatnonzero(second[1][0] >= 0))
+    return bool(second[0] < first[0] and kept)
 
 
 def _commit(mt, template, seg, res, state, root):
@@ -1232,8 +1244,21 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
     results = mt.match_segment(seg_name, mk, tm, scale, root=(depth == 0), need=max(branch, mt.o.branch_max))
     if results:
         s0 = results[0].score
+        every = results
         results = [r for k, r in enumerate(results[:max(branch, mt.o.branch_max)])
                    if (k < branch and r.score <= s0 + mt.o.branch_gap) or r.score <= s0 + mt.o.branch_close]
+        if mt.absent_pass and depth > 0:
+            # Second pass: the best hypothesis of every pattern of absent markers within the gap
+            # is tried with its subtree too. Which marker is absent shows below: a thorax
+            # without C7 that puts C7 on a shoulder point and leaves CLAV out fits a little
+            # better on its own than the one that leaves C7 out, and shifts the arm below.
+            seg_idx = ms.segment_indices(seg_name)
+            patterns = {frozenset(m for m in seg_idx if m not in r.tracks and mk[m] < 0) for r in results}
+            for r in every:
+                pat = frozenset(m for m in seg_idx if m not in r.tracks and mk[m] < 0)
+                if pat not in patterns and r.score <= s0 + mt.o.branch_gap:
+                    patterns.add(pat)
+                    results.append(r)
     if depth == 0 and results and np.isfinite(results[0].shape_residual):
         # How well the root fits says whether the template is this subject (a static trial of
         # the same person) or somebody else: shapes are then trusted accordingly.

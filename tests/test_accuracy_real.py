@@ -102,7 +102,7 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 19 of the 40 cases (11 before the
+# Measured over 10 markers x 4 CMU trials: no false label in 22 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -111,6 +111,9 @@ ABSENT_CASES = [
     ("cmu_06_01_probable.c3d", "STRN"),  # 62.5 % / 35.0 % before: upper body turned round
     ("cmu_16_07.c3d", "C7"),             # 89.9 % / 10.1 % before: head shifted
     ("cmu_16_07.c3d", "LELB"),           # 87.5 % / 10.0 % before: left forearm and hand shifted
+    ("cmu_07_01.c3d", "C7"),             # 82.5 % / 17.5 % before: C7 on RSHO, the right arm shifted
+    ("cmu_07_12.c3d", "C7"),             # 82.5 % / 17.5 % before: the same
+    ("cmu_07_01.c3d", "LSHO"),           # 87.5 % / 12.5 % before: the left arm shifted
     ("cmu_06_01_probable.c3d", "LFWT"),
     ("cmu_16_07.c3d", "LKNE"),
 ]
@@ -126,7 +129,10 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     And an absent bony marker's label often went to a neighbour whose own label moved on down
     the limb, until a *variable* marker (UPA, FRM, FIN) was left without a point: the matching's
     second pass (markers allowed absent) now also runs when a variable marker is left out while
-    a track stays unlabeled."""
+    a track stays unlabeled, tries the best hypothesis of every pattern of absent markers of a
+    segment with its subtree (a thorax without C7 that puts C7 on a shoulder point and leaves
+    CLAV out fits a little better on its own), and wins when cheaper while labeling every
+    track the first pass labeled."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg
