@@ -33,7 +33,7 @@ from __future__ import annotations
 import heapq
 import logging
 from operator import itemgetter
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace, field
 
 import numpy as np
 
@@ -1156,23 +1156,24 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     total, state, segs = _solve(mt, template, ms.root.name, state0, 0)
     left_out = template.present & (state[2] < 0)
     log.debug("articulated matching: first pass leaves out %s", [ms.markers[m] for m in np.flatnonzero(left_out)])
-    if opts.absent_pass and (_bony_left_out(mt, template, state[2])
-                             or (left_out.any() and (state[0] < 0).any())):
-        # A bony marker found no track, or a variable one did while a track stays unlabeled:
-        # a marker may be absent from the trial, and then the first pass, which leaves a bony
-        # marker out only when nothing else fits, has often put another point in its place and
-        # shifted the labels around it (a pelvis without LFWT matched on the shoulders and
-        # head; a thorax without STRN turned round, both arms swapped, until a variable UPA or
-        # FIN was left without a point). Search again with any one marker of a segment
-        # allowed absent, and keep that labeling when it is clearly cheaper: a template that
-        # fits poorly (a built-in one on an unusual head) also saves a little by leaving out
-        # a marker that is there (19-21 on two Plug-in Gait trials, 47-185 with a marker absent).
+    if opts.absent_pass and left_out.any():
+        # A marker found no track (a bony one, or a variable one at the end of a chain of
+        # shifted labels): it may be absent from the trial, and then the first pass, which
+        # leaves a bony marker out only when nothing else fits, has often put another point
+        # in its place and shifted the labels around it (a pelvis without LFWT matched on the
+        # shoulders and head; a thorax without STRN turned round, both arms swapped, until a
+        # variable UPA or FIN was left without a point). Search again with any one marker of
+        # a segment allowed absent; see _second_pass_wins for which labeling is kept.
         shape_weight = mt.shape_weight
         mt.shape_weight, mt.absent_pass = opts.shape_weight, True
         got = _solve(mt, template, ms.root.name, state0, 0)
         mt.absent_pass = False
         log.debug("articulated matching: first pass %.2f, second pass (absent markers) %s", total,
                   "none" if got is None else f"{got[0]:.2f}")
+        if got is not None:
+            got = _restore_first_pass(template, (total, state, segs), got)
+            log.debug("articulated matching: second pass leaves out %s",
+                      [ms.markers[m] for m in np.flatnonzero(template.present & (got[1][2] < 0))])
         if got is not None and _second_pass_wins((total, state), got, opts):
             log.debug("articulated matching: second pass with absent markers %.2f -> %.2f", total, got[0])
             total, state, segs = got
@@ -1185,6 +1186,41 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     log.debug("articulated matching: total score %.2f", total)
     return ArticulatedMatch(track_marker=tm, track_confidence=tc, segments=segs, scale=scale or 1.0,
                             score=float(total))
+
+
+def _restore_first_pass(template, first, second):
+    """The second pass's labeling, with the first pass's label back on every track it leaves
+    unlabeled whose marker it leaves out, in segments both passes label alike otherwise
+    (allowed to leave any one marker of a segment out, the second pass drops a marker that is
+    there when the template fits that segment poorly: T10 on the CMU subjects, saving more
+    than the absent penalty)."""
+    tm1, _, mk1, _ = first[1]
+    total, (tm, tc, mk, scale), segs = second
+    ms = template.marker_set
+
+    def same_segments(m):
+        # Every segment with the marker is labeled alike by both passes but for it: the
+        # first pass's label is then its, not part of a labeling the second pass undid.
+        for seg in ms.segments:
+            idx = ms.segment_indices(seg.name)
+            if m in idx and any(mk[k] != mk1[k] for k in idx if k != m):
+                return False
+        return True
+
+    back = [m for m in np.flatnonzero(template.present & (mk < 0))
+            if mk1[m] >= 0 and tm[mk1[m]] < 0 and same_segments(m)]
+    if not back:
+        return second
+    tm, tc, mk = tm.copy(), tc.copy(), mk.copy()
+    segs = list(segs)
+    conf1 = first[1][1]
+    for m in back:
+        j = int(mk1[m])
+        mk[m], tm[j], tc[j] = j, m, conf1[j]
+        for k, r in enumerate(segs):
+            if ms.markers[m] in ms.segment(r.name).markers and m not in r.tracks:
+                segs[k] = replace(r, tracks={**r.tracks, int(m): j})
+    return total, (tm, tc, mk, scale), segs
 
 
 def _second_pass_wins(first, second, opts) -> bool:

@@ -102,7 +102,7 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 22 of the 40 cases (11 before the
+# Measured over 10 markers x 4 CMU trials: no false label in 27 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -114,6 +114,9 @@ ABSENT_CASES = [
     ("cmu_07_01.c3d", "C7"),             # 82.5 % / 17.5 % before: C7 on RSHO, the right arm shifted
     ("cmu_07_12.c3d", "C7"),             # 82.5 % / 17.5 % before: the same
     ("cmu_07_01.c3d", "LSHO"),           # 87.5 % / 12.5 % before: the left arm shifted
+    ("cmu_07_12.c3d", "LELB"),           # 90.0 % / 10.0 % before: the left forearm and hand shifted
+    ("cmu_06_01_probable.c3d", "LSHO"),  # 87.5 % / 12.6 % before: the left arm shifted
+    ("cmu_07_12.c3d", "LTHI"),           # 97.5 % / 2.5 % before: LTHI on LSHN
     ("cmu_06_01_probable.c3d", "LFWT"),
     ("cmu_16_07.c3d", "LKNE"),
 ]
@@ -132,7 +135,10 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     a track stays unlabeled, tries the best hypothesis of every pattern of absent markers of a
     segment with its subtree (a thorax without C7 that puts C7 on a shoulder point and leaves
     CLAV out fits a little better on its own), and wins when cheaper while labeling every
-    track the first pass labeled."""
+    track the first pass labeled; it runs whenever the first pass leaves a marker out, and the
+    first pass's label comes back on a track the second leaves unlabeled when both label that
+    marker's segments alike otherwise (the second pass drops T10, which is there, on these
+    subjects)."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg
