@@ -1174,13 +1174,17 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
             got = _restore_first_pass(template, (total, state, segs), got)
             log.debug("articulated matching: second pass leaves out %s",
                       [ms.markers[m] for m in np.flatnonzero(template.present & (got[1][2] < 0))])
-        if got is not None and _second_pass_wins((total, state), got, opts):
+        if got is not None and _second_pass_wins(mt, template, (total, state), got, opts):
             log.debug("articulated matching: second pass with absent markers %.2f -> %.2f", total, got[0])
             total, state, segs = got
+            # The repairs below re-solve limbs: as the second pass did (else a limb without
+            # its ankle takes the heel for it again).
+            mt.absent_pass = True
         else:
             mt.shape_weight = shape_weight
     state, segs = _order_repair(mt, template, state, segs)
     state, segs = _mirror_repair(mt, template, state, segs)
+    mt.absent_pass = False
     tm, tc, mk, scale = state
     _fill_by_elimination(mt, template, tm, tc, mk)
     log.debug("articulated matching: total score %.2f", total)
@@ -1223,16 +1227,31 @@ def _restore_first_pass(template, first, second):
     return total, (tm, tc, mk, scale), segs
 
 
-def _second_pass_wins(first, second, opts) -> bool:
+def _second_pass_wins(mt, template, first, second, opts) -> bool:
     """Whether the second pass's labeling (markers allowed absent) replaces the first's: when
     clearly cheaper (``absent_gain``: a template that fits poorly also saves a little by
     leaving out a marker that is there), or cheaper at all while labeling every track the
     first pass labeled (then nothing there was left out: the first pass had put a point in
-    an absent marker's place and shifted the labels around it)."""
-    if second[0] < first[0] - opts.absent_gain:
+    an absent marker's place and shifted the labels around it).
+
+    Both passes charge a bony marker left out once per segment that has it: an absent ankle
+    twice, for the shank and for the foot. Compared here charged once.
+    """
+    ms = template.marker_set
+    bony = template.present & ~mt.variable
+    n_segs = np.array([sum(1 for seg in ms.segments if m in seg.markers) for m in ms.markers])
+
+    def once(total, mk, penalty):
+        return total - penalty * float(np.maximum(n_segs[bony & (mk < 0)] - 1, 0).sum())
+
+    t1 = once(first[0], first[1][2], opts.missing_penalty)
+    t2 = once(second[0], second[1][2], opts.absent_penalty)
+    if t2 < t1 - opts.absent_gain:
         return True
     kept = set(np.flatnonzero(first[1][0] >= 0)) <= set(np.flatnonzero(second[1][0] >= 0))
-    return bool(second[0] < first[0] and kept)
+    log.debug("articulated matching: first and second pass charging shared markers once %.2f, %.2f; "
+              "the second labels every track of the first: %s", t1, t2, kept)
+    return bool(t2 < t1 and kept)
 
 
 def _commit(mt, template, seg, res, state, root):

@@ -102,7 +102,7 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 27 of the 40 cases (11 before the
+# Measured over 10 markers x 4 CMU trials: no false label in 30 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -117,6 +117,8 @@ ABSENT_CASES = [
     ("cmu_07_12.c3d", "LELB"),           # 90.0 % / 10.0 % before: the left forearm and hand shifted
     ("cmu_06_01_probable.c3d", "LSHO"),  # 87.5 % / 12.6 % before: the left arm shifted
     ("cmu_07_12.c3d", "LTHI"),           # 97.5 % / 2.5 % before: LTHI on LSHN
+    ("cmu_07_01.c3d", "LWRA"),           # 90.0 % / 10.0 % before: both hands shifted
+    ("cmu_16_07.c3d", "RANK"),           # 92.6 % / 5.0 % before: RANK on RHEE, RTOE on RMT5
     ("cmu_06_01_probable.c3d", "LFWT"),
     ("cmu_16_07.c3d", "LKNE"),
 ]
@@ -138,7 +140,8 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     track the first pass labeled; it runs whenever the first pass leaves a marker out, and the
     first pass's label comes back on a track the second leaves unlabeled when both label that
     marker's segments alike otherwise (the second pass drops T10, which is there, on these
-    subjects)."""
+    subjects); an absent marker two segments share (the ankle) is compared charged once, and
+    the left/right repairs after a second pass re-solve limbs as it did."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg
