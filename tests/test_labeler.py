@@ -58,8 +58,14 @@ def test_marker_absent_from_calibration_window_lends_its_label_to_nobody():
 # the pelvis, thorax or shoulder the first pass puts other points in its place (LFWT absent:
 # the pelvis matched on the shoulders and head, 0 % correct, 80 % false; STRN 49.5 % / 42 %;
 # LSHO 74.6 % / 15 %); the second pass, with one marker per segment allowed absent, does not.
-@pytest.mark.parametrize("gone_marker", ["LTHI", "RTHI", "LKNE", "LFWT", "STRN", "LSHO"])
-def test_ghosts_and_zero_gaps_and_missing_marker_stay_unlabeled(gone_marker):
+# LELB absent put the head on the left hand (75.3 % / 21.4 %) and RANK absent the heel in the
+# ankle's place (95.0 % / 2.5 %) until the second pass ran whenever a marker is left out and
+# compared an absent shared marker charged once.
+# (LELB: 96.7 % correct, the rest of the left arm is found later in some fragments.)
+@pytest.mark.parametrize("gone_marker, min_correct", [
+    ("LTHI", 0.98), ("RTHI", 0.98), ("LKNE", 0.98), ("LFWT", 0.98), ("STRN", 0.98), ("LSHO", 0.98),
+    ("LELB", 0.96), ("RANK", 0.98)])
+def test_ghosts_and_zero_gaps_and_missing_marker_stay_unlabeled(gone_marker, min_correct):
     tr = _trial(5)
     ms = builtin_marker_set("cmu41")
     pts = tr.points_mm.copy()
@@ -75,7 +81,7 @@ def test_ghosts_and_zero_gaps_and_missing_marker_stay_unlabeled(gone_marker):
     res = label_trial(x, builtin_template("cmu41"), rate_hz=tr.rate_hz)
     sc = score(res.assignment, truth, x, ms)
     assert sc.false <= 0.002, str(sc)
-    assert sc.correct >= 0.98, str(sc)
+    assert sc.correct >= min_correct, str(sc)
     ghost_cols = np.flatnonzero(truth < 0)
     assert not np.isin(res.assignment, ghost_cols).any(), "a ghost took a marker's label"
     assert (res.assignment[:, gone] < 0).all()
