@@ -1380,12 +1380,14 @@ def _children_by_size(ms, name):
 
 
 def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk):
-    """Label a segment's last missing marker with the one unlabeled track rigid with all the others.
+    """Label a segment's last missing marker, a variable one, with the one unlabeled track
+    rigid with all the others.
 
     Shape alone cannot place a variable marker (a wand put anywhere on the
     segment), so the matching may leave it out; when exactly one unlabeled
     track moves rigidly with every labeled marker of that segment, it is
-    that marker (the paper's propagation by elimination).
+    that marker (the paper's propagation by elimination). Bony markers are
+    not filled this way (see the loop).
     """
     ms = template.marker_set
     tol = mt.o.rigid_tol_mm
