@@ -35,6 +35,11 @@ included, and its main thread alone (the event loop with the per-frame
 labeling; the rest is ZeroMQ's I/O thread and the worker) -- and per wall
 second (1.0 = one core busy).
 
+A frame missing at the subscriber is located with the daemon's own counts over
+its step (control socket): lost before the daemon (fewer taken in than sent),
+inside it (taken in, not published, not counted as dropped) or after it
+published (``missing_frames``, ``daemon_in``, ``daemon_out`` in the JSON).
+
 A rate is *sustained* when no frame was dropped or lost, each was answered
 exactly once, the labels came out at >= 95 % of the rate, and the
 end-to-end p99 stayed under 1 s (no backlog growing through the step).
@@ -251,6 +256,9 @@ async def _measure_step(*, name, rate_hz, n_frames, max_rate, pub, feed, log, co
         "daemon_p50_ms": d["p50_ms"], "daemon_p99_ms": d["p99_ms"], "daemon_max_ms": d["max_ms"],
         "e2e_p50_ms": e["p50_ms"], "e2e_p99_ms": e["p99_ms"], "e2e_max_ms": e["max_ms"],
         "dropped": dropped, "missing": check["n_missing"], "duplicated": check["n_duplicated"],
+        "missing_frames": list(check["missing"])[:10],
+        # Where a frame the subscriber never saw was lost: the daemon's own counts over the step.
+        "daemon_in": st1.frames_in - st0.frames_in, "daemon_out": st1.frames_out - st0.frames_out,
         "publisher_waits": stats.send_waits, "publisher_max_lag_ms": 1e3 * stats.max_lag_s,
         "cpu_ms_per_frame": 1e3 * cpu_s / max(stats.frames_sent, 1),
         "cpu_main_ms_per_frame": 1e3 * (main1 - main0) / max(stats.frames_sent, 1),
@@ -410,6 +418,14 @@ def _verdicts(result: dict) -> list[str]:
                f"{'none' if best is None else f'{best:g} Hz'} (steps {tried}"
                + (f"; skipped {', '.join(f'{r:g} Hz' for r in skipped)}" if skipped else "")
                + ")")
+    for st in result["steps"]:
+        if st["missing"]:
+            side = ("before the daemon (it took in fewer than were sent)" if st["daemon_in"] < st["frames"]
+                    else "after the daemon published" if st["daemon_out"] >= st["frames"]
+                    else "inside the daemon (taken in, not published, not counted as dropped)")
+            out.append(f"      step {st['step']}: {st['missing']} frame(s) missing at the subscriber "
+                       f"(frames {st['missing_frames']}): the daemon took in {st['daemon_in']} and "
+                       f"published {st['daemon_out']} of {st['frames']} sent: lost {side}")
     mx = steps.get("max rate")
     if mx is not None:
         out.append(f"      as fast as it goes: {_fmt(mx['labels_hz'], '.0f')} labels/s, "
