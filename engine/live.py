@@ -851,13 +851,8 @@ class _Reidentifier:
             h = np.column_stack([h[r], c])
         if h.shape[0] == 0 or h.shape[0] > self.max_hyps:
             return []
-        dst = x[h]
-        src = np.ascontiguousarray(np.broadcast_to(shape, dst.shape))
-        r, cs, cd, _ = _kabsch(src, dst, np.ones(h.shape))
-        fit = np.einsum("bij,bkj->bki", r, src - cs[:, None]) + cd[:, None]
-        rms = np.sqrt(((fit - dst) ** 2).sum(-1).mean(-1))
-        tol_rms = 2.0 * float(np.max(self.sigma[np.ix_(g, g)])) + 5.0
-        keep = np.flatnonzero(rms <= tol_rms)
+        rms = self._shape_rms(shape, x[h])
+        keep = np.flatnonzero(rms <= self._tol_rms(g))
         keep = keep[np.argsort(rms[keep])][: self.keep_hyps]
         return [h[i] for i in keep]
 
@@ -926,21 +921,28 @@ class _Reidentifier:
         points fit the group's shape in that order only (a foot turned end for end fits its
         near-symmetric shape too: such a group proves nothing)."""
         ok = np.zeros(self.m, dtype=bool)
-        for g, shape, smax in self.groups:
+        for g, shape, _ in self.groups:
             ga = np.asarray(g, dtype=np.intp)
             rows = mr[ga]
             if (rows < 0).any() or not np.isin(ga, markers).any():
                 continue
-            perms = self._perms(len(ga))
-            dst = x[rows][perms]                                  # (P, k, 3), identity first
-            src = np.ascontiguousarray(np.broadcast_to(shape, dst.shape))
-            r, cs, cd, _ = _kabsch(src, dst, np.ones(dst.shape[:2]))
-            fit = np.einsum("bij,bkj->bki", r, src - cs[:, None]) + cd[:, None]
-            rms = np.sqrt(((fit - dst) ** 2).sum(-1).mean(-1))
-            tol = 2.0 * smax + 5.0
+            rms = self._shape_rms(shape, x[rows][self._perms(len(ga))])   # identity order first
+            tol = self._tol_rms(g)
             if rms[0] <= tol and not (rms[1:] <= tol).any():
                 ok[ga] = True
         return ok
+
+    @staticmethod
+    def _shape_rms(shape, dst):
+        """(B,) rms residual (mm) of a rigid fit of ``shape`` (k, 3) onto each of ``dst`` (B, k, 3)."""
+        src = np.ascontiguousarray(np.broadcast_to(shape, dst.shape))
+        r, cs, cd, _ = _kabsch(src, dst, np.ones(dst.shape[:2]))
+        fit = np.einsum("bij,bkj->bki", r, src - cs[:, None]) + cd[:, None]
+        return np.sqrt(((fit - dst) ** 2).sum(-1).mean(-1))
+
+    def _tol_rms(self, g) -> float:
+        """Largest rms residual (mm) of a rigid group's points that fit its shape."""
+        return 2.0 * float(np.max(self.sigma[np.ix_(g, g)])) + 5.0
 
     def _perms(self, k):
         """(k!, k) every order of k items, the identity first (cached)."""
