@@ -1186,7 +1186,7 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     state, segs = _mirror_repair(mt, template, state, segs)
     mt.absent_pass = False
     tm, tc, mk, scale = state
-    _fill_by_elimination(mt, template, tm, tc, mk)
+    _fill_by_elimination(mt, template, tm, tc, mk, scale)
     log.debug("articulated matching: total score %.2f", total)
     return ArticulatedMatch(track_marker=tm, track_confidence=tc, segments=segs, scale=scale or 1.0,
                             score=float(total))
@@ -1379,7 +1379,7 @@ def _children_by_size(ms, name):
     return sorted(ms.children(name), key=lambda c: -_subtree_size(ms, c.name))
 
 
-def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk):
+def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk, scale):
     """Label a segment's last missing marker, a variable one, with the one unlabeled track
     rigid with all the others.
 
@@ -1422,7 +1422,7 @@ def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk):
                 # The only candidate of two segments (the forearm's FRM and the hand's FIN when
                 # the finger's track is not in the window): the segment whose template puts its
                 # missing marker nearest the track has it, when clearly nearest.
-                err = {n: _placement_error(mt, template, n, wants[n][0], j, mk) for n in [name] + rivals}
+                err = {n: _placement_error(mt, template, n, wants[n][0], j, mk, scale) for n in [name] + rivals}
                 best = min(err, key=err.get)
                 others = [e for n, e in err.items() if n != best]
                 if best != name or not err[best] < 0.5 * min(others):
@@ -1432,20 +1432,16 @@ def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk):
             break
 
 
-def _placement_error(mt, template, seg_name, m, j, mk) -> float:
+def _placement_error(mt, template, seg_name, m, j, mk, scale) -> float:
     """Median distance (mm) of track j from where the segment's template puts marker m, the
-    template fitted (similarity) onto the segment's labeled markers in every sample frame;
-    inf when fewer than three are labeled."""
-    ms = template.marker_set
-    sm = template.segments[seg_name]
-    idx = list(ms.segment_indices(seg_name))
-    have = [a for a, k in enumerate(idx) if k != m and mk[k] >= 0 and sm.present[a]]
-    if len(have) < 3:
+    segment posed on its labeled markers in every sample frame (``segment_frames``); inf
+    when it has no pose (fewer than three labeled)."""
+    fr = mt.segment_frames(seg_name, mk, scale)
+    if fr is None:
         return np.inf
-    x = mt.x[:, [mk[idx[a]] for a in have]]
-    r, t, s, _ = fit_transform(np.broadcast_to(sm.shape_mm[have], x.shape), x, scale=True,
-                               compute_rms=False)
-    pred = apply_transform(r, t, s, sm.shape_mm[[idx.index(m)]])[:, 0]
+    sm = template.segments[seg_name]
+    a = template.marker_set.segment_indices(seg_name).index(m)
+    pred = apply_transform(*fr, sm.shape_mm[[a]])[:, 0]
     d = np.linalg.norm(pred - mt.x[:, j], axis=-1)
     d = d[np.isfinite(d)]
     return float(np.median(d)) if d.size else np.inf
