@@ -88,34 +88,24 @@ class DistanceStats:
         n_seen = seen.sum(axis=1)
         if p.shape[0] and (n > 64 or float(np.mean(n_seen)) < 0.3 * n):
             # Many tracks, or sparse frames (a trial cut into fragments: hundreds of columns,
-            # a few dozen present at a time): frame by frame, only the pairs present in the
-            # frame are computed and added (the dense (frames, n, n, 3) arrays below would
-            # cost tens of times more).
-            for f in np.flatnonzero(n_seen):
-                if n_seen[f] == n:
-                    # Every track present (hundreds of computed points in every frame): whole
-                    # matrices, no fancy indexing (the same sums, three times faster).
-                    d = cdist(p[f], p[f])
-                    if not self._shift_full:
-                        fresh = np.isnan(self._shift)
-                        self._shift[fresh] = d[fresh]
-                        self._shift_full = True
-                    d -= self._shift
-                    self._s1 += d
-                    d *= d
-                    self._s2 += d
-                    self.count_ += 1
-                    continue
-                v = np.flatnonzero(seen[f])
-                d = cdist(p[f, v], p[f, v])
-                ix = np.ix_(v, v)
-                shift = self._shift[ix]
-                shift = np.where(np.isnan(shift), d, shift)
-                self._shift[ix] = shift
-                d -= shift
-                self._s1[ix] += d
-                self._s2[ix] += d * d
-                self.count_[ix] += 1
+            # a few dozen present at a time): only the pairs present in a frame are computed
+            # and added (the dense (frames, n, n, 3) arrays below would cost tens of times
+            # more).
+            full = n_seen == n
+            for f in np.flatnonzero(full):
+                # Every track present (hundreds of computed points in every frame): whole
+                # matrices, no fancy indexing (the same sums, three times faster).
+                d = cdist(p[f], p[f])
+                if not self._shift_full:
+                    fresh = np.isnan(self._shift)
+                    self._shift[fresh] = d[fresh]
+                    self._shift_full = True
+                d -= self._shift
+                self._s1 += d
+                d *= d
+                self._s2 += d
+                self.count_ += 1
+            self._update_sparse(p, seen, n_seen, np.flatnonzero((n_seen > 0) & ~full))
             return self
         # Chunks of frames small enough that the (chunk, n, n, 3) difference array stays
         # around 40 MB, whatever the number of tracks.
@@ -133,6 +123,67 @@ class DistanceStats:
             self._s2 += (x * x).sum(axis=0)
             self.count_ += ok.sum(axis=0)
         return self
+
+    #: Pairs per batch of the sparse update (a few tens of MB of temporaries).
+    _SPARSE_BATCH_PAIRS = 1_000_000
+
+    def _update_sparse(self, p, seen, n_seen, frames):
+        """Add the frames ``frames`` of p, only the pairs present in each (a trial cut into
+        fragments: hundreds of columns, a few dozen present at a time).
+
+        Frames with the same number of present tracks are stacked, so that every pair of
+        every frame is one element of flat arrays; the sums go in with ``bincount`` (no
+        per-frame fancy indexing: 1.3-1.8x faster than frame by frame on 300 frames of 80-345
+        columns)."""
+        n = self.n_tracks
+        if frames.size == 0:
+            return
+        # A present track is seen with itself, at distance 0.
+        diag = seen[frames].sum(axis=0)
+        ii = np.arange(n)
+        self.count_[ii, ii] += diag
+        self._shift[ii[diag > 0], ii[diag > 0]] = 0.0
+        ks = n_seen[frames]
+        frames = frames[ks >= 2]
+        ks = ks[ks >= 2]
+        if frames.size == 0:
+            return
+        keys_all, d_all = [], []
+        for k in np.unique(ks):
+            fk = frames[ks == k]
+            a, b = np.triu_indices(int(k), 1)
+            step = max(1, self._SPARSE_BATCH_PAIRS // a.size)
+            for s0 in range(0, fk.size, step):
+                fb = fk[s0:s0 + step]
+                cols = np.nonzero(seen[fb])[1].reshape(fb.size, int(k))       # (F, k), ascending
+                ia, ib = cols[:, a], cols[:, b]                              # (F, P)
+                q = p[fb[:, None], cols]                                     # (F, k, 3)
+                d2 = None
+                for c in range(3):
+                    x = q[..., c]
+                    dx = x[:, a] - x[:, b]                                   # (F, P)
+                    dx *= dx
+                    d2 = dx if d2 is None else d2 + dx
+                keys_all.append((ia * n + ib).ravel())
+                d_all.append(np.sqrt(d2).ravel())
+        keys = np.concatenate(keys_all)
+        d = np.concatenate(d_all)
+        shift = self._shift.ravel()          # a view: (n, n) is contiguous
+        fresh = np.isnan(shift[keys])
+        if fresh.any():
+            # Any distance of the pair serves as its shift (it only keeps the sums small).
+            shift[keys[fresh]] = d[fresh]
+        x = d - shift[keys]
+        m = n * n
+        s1 = np.bincount(keys, weights=x, minlength=m).reshape(n, n)
+        s2 = np.bincount(keys, weights=x * x, minlength=m).reshape(n, n)
+        c = np.bincount(keys, minlength=m).reshape(n, n)
+        self._s1 += s1 + s1.T
+        self._s2 += s2 + s2.T
+        self.count_ += c + c.T
+        # Keep the shift symmetric.
+        upd = c > 0
+        self._shift.T[upd] = self._shift[upd]
 
     def mean(self) -> np.ndarray:
         """Mean distance per pair, shape (n_tracks, n_tracks); NaN where never seen together."""

@@ -402,3 +402,29 @@ def test_many_or_sparse_tracks_give_the_plain_statistics(n, visible):
     np.fill_diagonal(want, 0.0)
     np.testing.assert_allclose(got.std(), want, rtol=1e-9, atol=1e-9)
     assert (count >= 2).sum() > 2 * n  # not a degenerate comparison
+
+
+def test_sparse_path_mixed_frames_and_updates_in_parts():
+    """Frames with every track present, frames with a few, frames with one track alone and
+    empty frames, added in two updates, give the plain statistics (the sparse path stacks the
+    frames by how many tracks are present: every group must land on its own pairs)."""
+    rng = np.random.default_rng(7)
+    n = 70
+    p = rng.normal(0.0, 300.0, (90, n, 3))
+    vis = rng.random((90, n)) < rng.choice([0.05, 0.2, 0.6], size=(90, 1))
+    vis[::9] = True                       # all present
+    vis[4] = False
+    vis[4, 3] = True                      # one track alone
+    vis[5] = False                        # empty
+    p[~vis] = np.nan
+    got = DistanceStats(n).update(p[:40]).update(p[40:])
+    d = pairwise_distances(p)
+    count = (~np.isnan(d)).sum(axis=0)
+    np.testing.assert_array_equal(got.count_, count)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        np.testing.assert_allclose(got.mean(), np.nanmean(d, axis=0), rtol=1e-12)
+        want = np.where(count >= 2, np.nanstd(d, axis=0), np.nan)
+    np.fill_diagonal(want, 0.0)
+    np.testing.assert_allclose(got.std(), want, rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(got.mean(), got.mean().T)
