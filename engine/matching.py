@@ -241,6 +241,8 @@ class SegmentMatch:
     n_hypotheses : int
     failed : bool
         No hypothesis fitted: only the markers the parent labeled (``fail_penalty``).
+    body_cost : float
+        Root hypotheses: the whole-body fit's part of the score (NaN for other segments).
     """
 
     name: str
@@ -250,6 +252,7 @@ class SegmentMatch:
     margin: float = 0.0
     n_hypotheses: int = 0
     failed: bool = False
+    body_cost: float = np.nan
 
 
 @dataclass
@@ -876,9 +879,9 @@ class _Matcher:
         anchor_tracks = [j for _, j in anchors]
         scored = self._score_hyps(sm, var, hyps, place, anchor_tracks, scale, parent_c, root)
         if o.use_kdtree:
-            keys = {tuple(sorted(h.items())) for _, _, h in scored}
+            keys = {tuple(sorted(h.items())) for _, _, h, _ in scored}
             extra, sets = [], []
-            for _, _, h in scored:
+            for _, _, h, _ in scored:
                 idx = tuple(sorted(i for i, j in h.items() if j >= 0))
                 trs = tuple(sorted(h[i] for i in idx))
                 if len(idx) < 3 or (idx, trs) in sets:
@@ -897,15 +900,27 @@ class _Matcher:
                 scored += self._score_hyps(sm, var, extra, place, anchor_tracks, scale, parent_c, root)
                 scored.sort(key=lambda z: z[0])
         results, seen = [], []
-        for total, shp, h in scored:
+        for total, shp, h, body in scored:
             lab = {int(midx[i]): int(j) for i, j in h.items() if j >= 0}
             if lab in seen:
                 continue
             seen.append(lab)
             results.append(SegmentMatch(name=seg_name, tracks=lab, score=float(total),
-                                        shape_residual=float(shp), n_hypotheses=len(scored)))
+                                        shape_residual=float(shp), n_hypotheses=len(scored),
+                                        body_cost=float(body)))
             if len(results) > (n_results or max(o.branch, o.branch_trunk)):
                 break
+        if root and scored:
+            # The root hypothesis within the gap that the rest of the body fits best is kept
+            # among the results, however far down (see _solve).
+            near = [z for z in scored if z[0] <= scored[0][0] + o.branch_gap and np.isfinite(z[3])]
+            if near:
+                total, shp, h, body = min(near, key=lambda z: z[3])
+                lab = {int(midx[i]): int(j) for i, j in h.items() if j >= 0}
+                if lab not in seen:
+                    results.append(SegmentMatch(name=seg_name, tracks=lab, score=float(total),
+                                                shape_residual=float(shp), n_hypotheses=len(scored),
+                                                body_cost=float(body)))
         for r in results:
             others = [q.score for q in results if q is not r]
             r.margin = (min(others) - r.score) if others else np.inf
@@ -1017,7 +1032,8 @@ class _Matcher:
         return np.where(ang > self.o.max_turn_deg, self.o.turn_penalty, 0.0)
 
     def _score_hyps(self, sm, var, hyps, place, anchor_tracks, scale, parent_c, root):
-        """Score hypotheses (batched per template subset). Returns sorted (total, shape, h).
+        """Score hypotheses (batched per template subset). Returns sorted (total, shape, h, body)
+        (body: the whole-body fit's cost of a root hypothesis, else NaN).
 
         A frame-free prefilter ranks all hypotheses; only the best few get the
         full per-frame similarity fit, side cue and (root) whole-body fit.
@@ -1065,6 +1081,7 @@ class _Matcher:
             groups2.setdefault(item[2], []).append(item)
         out = []
         for idx, items in groups2.items():
+            body = np.full(len(items), np.nan)
             idx_l = list(idx)
             trs = np.array([[it[4][i] for i in idx_l] for it in items], dtype=int)
             w = np.where(var[idx_l], o.variable_weight, 1.0)
@@ -1077,13 +1094,14 @@ class _Matcher:
             if len(sm.extras_dist_mm):
                 total = total + self._extras_costs(sm, idx_l, trs, scale)
             if root and fits is not None:
-                total = total + self._body_costs(fits)
+                body = self._body_costs(fits)
+                total = total + body
                 if self.scale0:
                     # Soft prior: the root's scale should agree with the size of the whole cloud.
                     s_h = nanmedian(fits[2], axis=1)
                     z = np.log(np.maximum(s_h, 1e-6) / self.scale0) / o.scale_prior_rel
                     total = total + o.scale_prior_weight * _rho(z ** 2)
-            out += [(float(total[a]), float(shape_c[a]), items[a][4]) for a in range(len(items))]
+            out += [(float(total[a]), float(shape_c[a]), items[a][4], float(body[a])) for a in range(len(items))]
         out.sort(key=lambda z: z[0])
         return out
 
@@ -1314,6 +1332,17 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
                 if pat not in patterns and r.score <= s0 + mt.o.branch_gap:
                     patterns.add(pat)
                     results.append(r)
+    if depth == 0 and results:
+        # The whole-body fit is what tells the root apart from a few points of a limb that
+        # happen to have its shape (a pelvis without one of its markers, three of another
+        # subject's proportions, against a forearm and hand that fit them a little better):
+        # the hypothesis within the gap that the rest of the body fits best is tried too.
+        s0 = results[0].score
+        near = [r for r in every if r.score <= s0 + mt.o.branch_gap and np.isfinite(r.body_cost)]
+        if near:
+            by_body = min(near, key=lambda r: r.body_cost)
+            if all(by_body.tracks != r.tracks for r in results):
+                results.append(by_body)
     if depth == 0 and results and np.isfinite(results[0].shape_residual):
         # How well the root fits says whether the template is this subject (a static trial of
         # the same person) or somebody else: shapes are then trusted accordingly.

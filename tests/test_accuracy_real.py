@@ -102,7 +102,7 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 30 of the 40 cases (11 before the
+# Measured over 10 markers x 4 CMU trials: no false label in 32 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -120,6 +120,8 @@ ABSENT_CASES = [
     ("cmu_07_01.c3d", "LWRA"),           # 90.0 % / 10.0 % before: both hands shifted
     ("cmu_16_07.c3d", "RANK"),           # 92.6 % / 5.0 % before: RANK on RHEE, RTOE on RMT5
     ("cmu_06_01_probable.c3d", "LFWT"),
+    ("cmu_07_01.c3d", "LFWT"),           # 35.0 % / 37.5 % before: the pelvis on a forearm and hand
+    ("cmu_07_12.c3d", "LFWT"),           # 5.0 % / 70.0 % before: the same, the whole body shifted
     ("cmu_16_07.c3d", "LKNE"),
 ]
 
@@ -141,7 +143,13 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     first pass's label comes back on a track the second leaves unlabeled when both label that
     marker's segments alike otherwise (the second pass drops T10, which is there, on these
     subjects); an absent marker two segments share (the ankle) is compared charged once, and
-    the left/right repairs after a second pass re-solve limbs as it did."""
+    the left/right repairs after a second pass re-solve limbs as it did.
+
+    And a pelvis without LFWT: the three markers left, in another subject's proportions, fit
+    the template's triangle worse than three points of a forearm and hand do (19.9-20.0 against
+    16.1-17.2, 12th or lower of the root's hypotheses, of which the best 3-4 were tried with their
+    subtree), but the rest of the body fits around them best (whole-body cost 0.87 against
+    1.5-2.0): the root hypothesis within the gap that the whole body fits best is tried too."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg

@@ -87,6 +87,19 @@ def test_ghosts_and_zero_gaps_and_missing_marker_stay_unlabeled(gone_marker, min
     assert (res.assignment[:, gone] < 0).all()
 
 
+def test_walk_whose_root_fits_worse_than_a_limb_is_found_by_the_whole_body():
+    """This synthetic walk's pelvis fits the built-in template's worse than points elsewhere do
+    (the three best root hypotheses, each tried with its subtree, were all wrong: 0 % correct,
+    76 % false); the root hypothesis within the gap that the rest of the body fits best is
+    tried too, and its subtree wins."""
+    tr = _trial(55, motion="walk", height_m=1.55)
+    ms = builtin_marker_set("cmu41")
+    x, truth = unlabeled_input(tr.points_mm, np.arange(ms.n_markers), rate_hz=tr.rate_hz, seed=55)
+    sc = score(label_trial(x, builtin_template("cmu41"), rate_hz=tr.rate_hz).assignment, truth, x, ms)
+    assert sc.correct >= 0.97, str(sc)
+    assert sc.false <= 0.002, str(sc)
+
+
 def test_similarity_kdtree_baseline_runs_and_is_worse_on_a_moving_subject():
     tr = _trial(6, motion="rom", duration_s=4.0)
     ms = builtin_marker_set("cmu41")
