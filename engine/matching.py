@@ -103,6 +103,10 @@ class MatchOptions:
         any one marker per segment allowed absent from the trial, at
         ``absent_penalty`` per bony marker, and keep that labeling when its
         total score is lower by more than ``absent_gain``.
+    shared_repair_gain : float
+        A shared marker's track moves to a bony marker the child segment left
+        out (the shared marker then absent, charged once) when the two
+        segments' scores drop by more than this (see ``_shared_repair``).
     turn_penalty, max_turn_deg : float
         Score added to a trunk segment hypothesis (no left/right twin: thorax,
         head) whose orientation relative to its context segment is more than
@@ -195,6 +199,7 @@ class MatchOptions:
     absent_pass: bool = True
     absent_penalty: float = 12.0
     absent_gain: float = 30.0
+    shared_repair_gain: float = 4.0
     fail_penalty: float = 20.0
     max_candidates: int = 25
     max_hypotheses: int = 3000
@@ -1202,6 +1207,7 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
             mt.shape_weight = shape_weight
     state, segs = _order_repair(mt, template, state, segs)
     state, segs = _mirror_repair(mt, template, state, segs)
+    state, segs = _shared_repair(mt, template, state, segs)
     mt.absent_pass = False
     tm, tc, mk, scale = state
     _fill_by_elimination(mt, template, tm, tc, mk, scale)
@@ -1594,6 +1600,99 @@ def _order_repair(mt, template, state, segs):
                 for r in new_segs:
                     by_name[r.name] = r
     return state, _in_order(ms, by_name)
+
+
+def _segment_results(mt, seg_name, marker_track, track_marker, scale, n_results=24):
+    """A segment's best hypotheses given the labels (uncached, more of them than a search keeps)."""
+    sm = mt.t.segments[seg_name]
+    midx = np.array(mt.ms.segment_indices(seg_name))
+    return mt._match_segment(seg_name, sm, midx, marker_track, track_marker, scale, False, n_results=n_results)
+
+
+def _shared_repair(mt, template, state, segs):
+    """Give a shared marker's track to the marker its child segment left out, when cheaper.
+
+    A marker two segments share (the ankle: shank and foot) that is absent from the trial has
+    its place taken by a neighbour whose own label the child then leaves out (the heel labeled
+    as the ankle, the foot without its heel): the search charges an absent shared marker once
+    per segment, and that labeling is cheaper than the one that leaves the ankle out. For every
+    child that leaves a marker out while sharing a labeled marker with its parent, both
+    segments are scored again with the shared marker's track moved to the left-out marker and
+    the shared marker absent (charged once); kept when the two cost less than they did by
+    ``shared_repair_gain`` (the heel taken for an absent ankle on three CMU subjects: 8.9-9.5
+    less; an ankle that is there moved to a heel no calibration track covers on a synthetic
+    walk: 0.04-0.4). Scored as the second pass scores (markers allowed absent), from fresh
+    segment matches.
+    """
+    ms = template.marker_set
+    tm, tc, mk, scale = state
+    by_name = {r.name: r for r in segs}
+    saved = mt.absent_pass
+    mt.absent_pass = True
+    try:
+        for seg in ms.segments:
+            par = seg.parent
+            if not par or seg.name not in by_name or par not in by_name:
+                continue
+            c_idx = list(ms.segment_indices(seg.name))
+            p_idx = list(ms.segment_indices(par))
+            # Bony markers only: a variable one left out (a finger marker no calibration track
+            # covers) is found later in its fragments.
+            left = [b for b in c_idx if template.present[b] and mk[b] < 0 and not mt.variable[b]]
+            for m in (ms.index(x) for x in seg.shared):
+                j = int(mk[m])
+                if j < 0 or not left:
+                    continue
+                # The parent from its own anchors (its markers unlabeled, those it shares with
+                # its parent kept), the child from the parent's labels.
+                p_anchor = {ms.index(x) for x in ms.segment(par).shared}
+                mk_p = mk.copy()
+                mk_p[[k for k in p_idx if k not in p_anchor]] = -1
+                tm_p = tm.copy()
+                tm_p[(tm_p >= 0) & np.isin(tm_p, [k for k in p_idx if k not in p_anchor])] = -1
+                tm_p[[t for t in np.flatnonzero(tm >= 0) if tm[t] in c_idx and tm[t] not in p_idx]] = -1
+                p_res = _segment_results(mt, par, mk_p, tm_p, scale)
+                p_old_lab = {k: int(mk[k]) for k in p_idx if mk[k] >= 0}
+                p_new_lab = {k: t for k, t in p_old_lab.items() if k != m}
+                p_old = next((r for r in p_res if r.tracks == p_old_lab), None)
+                p_new = next((r for r in p_res if r.tracks == p_new_lab), None)
+                if p_old is None or p_new is None:
+                    log.debug("shared repair %s on %s: the parent's labeling with and without it not both "
+                              "among its %d best", ms.markers[m], par, len(p_res))
+                    continue
+                c_old_lab = {k: int(mk[k]) for k in c_idx if mk[k] >= 0}
+                best = None
+                for b in left:
+                    mk_c = mk.copy()
+                    mk_c[[k for k in c_idx if k not in p_idx]] = -1
+                    tm_c = tm.copy()
+                    tm_c[[t for t in np.flatnonzero(tm >= 0) if tm[t] in c_idx and tm[t] not in p_idx]] = -1
+                    c_res_old = _segment_results(mt, seg.name, mk_c, tm_c, scale)
+                    c_old = next((r for r in c_res_old if r.tracks == c_old_lab), None)
+                    mk_c[m], tm_c[j] = -1, -1
+                    c_res_new = _segment_results(mt, seg.name, mk_c, tm_c, scale)
+                    c_new_lab = {**{k: t for k, t in c_old_lab.items() if k != m}, b: j}
+                    c_new = next((r for r in c_res_new if r.tracks == c_new_lab), None)
+                    if c_old is None or c_new is None:
+                        log.debug("shared repair %s -> %s on %s: the child's labeling before or after not among "
+                                  "its best", ms.markers[m], ms.markers[b], seg.name)
+                        continue
+                    pen = (mt.o.missing_penalty_variable if mt.variable[m] else mt.o.absent_penalty)
+                    old = p_old.score + c_old.score
+                    new = p_new.score + c_new.score - pen
+                    log.debug("shared repair %s -> %s on %s/%s: %.2f -> %.2f", ms.markers[m], ms.markers[b],
+                              par, seg.name, old, new)
+                    if new < old - mt.o.shared_repair_gain and (best is None or new - old < best[0]):
+                        best = (new - old, b, p_new, c_new)
+                if best is not None:
+                    _, b, p_new, c_new = best
+                    tm, tc, mk = tm.copy(), tc.copy(), mk.copy()
+                    mk[m], mk[b], tm[j] = -1, j, b
+                    by_name[par], by_name[seg.name] = p_new, c_new
+                    left = [x for x in c_idx if template.present[x] and mk[x] < 0 and not mt.variable[x]]
+    finally:
+        mt.absent_pass = saved
+    return (tm, tc, mk, scale), _in_order(ms, by_name)
 
 
 def _bony_left_out(mt, template, mk, seg_names=None) -> bool:

@@ -102,7 +102,7 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 32 of the 40 cases (11 before the
+# Measured over 10 markers x 4 CMU trials: no false label in 34 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -122,6 +122,8 @@ ABSENT_CASES = [
     ("cmu_06_01_probable.c3d", "LFWT"),
     ("cmu_07_01.c3d", "LFWT"),           # 35.0 % / 37.5 % before: the pelvis on a forearm and hand
     ("cmu_07_12.c3d", "LFWT"),           # 5.0 % / 70.0 % before: the same, the whole body shifted
+    ("cmu_07_01.c3d", "RANK"),           # 97.5 % / 2.5 % before: RHEE taken for RANK
+    ("cmu_07_12.c3d", "RANK"),           # 97.5 % / 2.5 % before: the same
     ("cmu_16_07.c3d", "LKNE"),
 ]
 
@@ -149,7 +151,10 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     the template's triangle worse than three points of a forearm and hand do (19.9-20.0 against
     16.1-17.2, 12th or lower of the root's hypotheses, of which the best 3-4 were tried with their
     subtree), but the rest of the body fits around them best (whole-body cost 0.87 against
-    1.5-2.0): the root hypothesis within the gap that the whole body fits best is tried too."""
+    1.5-2.0): the root hypothesis within the gap that the whole body fits best is tried too.
+    Without RANK, the heel was taken for the ankle and the foot left its heel out (an absent
+    ankle is charged to the shank and to the foot in the search): the ankle's track now moves to
+    the heel, the ankle absent and charged once, when that makes shank and foot cheaper."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg

@@ -100,6 +100,19 @@ def test_walk_whose_root_fits_worse_than_a_limb_is_found_by_the_whole_body():
     assert sc.false <= 0.002, str(sc)
 
 
+def test_ankle_that_is_there_keeps_its_label_when_the_heel_is_left_out():
+    """On this synthetic walk the matching leaves RHEE out (no calibration track covers it) and
+    labels RANK right; moving the ankle's track to the heel (the shared-marker repair for an
+    absent ankle) scores 0.04-0.4 lower, and with no minimum gain it did so (94.9 % correct,
+    2.5 % false)."""
+    tr = _trial(22, motion="walk", marker_set="pig", height_m=1.85)
+    ms = builtin_marker_set("pig")
+    x, truth = unlabeled_input(tr.points_mm, np.arange(ms.n_markers), rate_hz=tr.rate_hz, seed=22)
+    sc = score(label_trial(x, builtin_template("pig"), rate_hz=tr.rate_hz).assignment, truth, x, ms)
+    assert sc.false <= 0.002, str(sc)
+    assert sc.correct >= 0.97, str(sc)
+
+
 def test_similarity_kdtree_baseline_runs_and_is_worse_on_a_moving_subject():
     tr = _trial(6, motion="rom", duration_s=4.0)
     ms = builtin_marker_set("cmu41")
