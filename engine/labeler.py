@@ -249,11 +249,39 @@ def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOp
     within ``late_std_mm``), and no other track that overlaps it in time
     (by more than a few frames) does: the pieces of one marker never
     overlap, so all of them are taken.
+
+    A track that keeps a labeled marker's own distances to that marker's segment mates (within
+    ``late_std_mm``, as that marker's track does), and never overlaps its track in time, is a
+    later piece of that marker and is not taken (the heel seen again after a gap fits an absent
+    ankle at the loose tolerance a variable mate gives).
     """
     ms = template.marker_set
     present = ~np.isnan(track_pts[..., 0])
     marker_track = {int(m): int(j) for j, m in enumerate(tm) if m >= 0}
     variable = set(ms.variable)
+
+    def mean_dist(c, tr):
+        both = present[:, c] & present[:, tr].all(axis=1)
+        if both.sum() < o.late_min_frames:
+            return None
+        return np.linalg.norm(track_pts[both][:, tr] - track_pts[both][:, [c]], axis=-1).mean(axis=0)
+
+    def piece_of_labeled(c, k):
+        for m2, j2 in marker_track.items():
+            if m2 == k or (present[:, c] & present[:, j2]).sum() > 5:
+                continue
+            for seg in ms.segments:
+                idx = list(ms.segment_indices(seg.name))
+                if m2 not in idx:
+                    continue
+                mates = [m for m in idx if m not in (m2, k) and m in marker_track]
+                if len(mates) < 2:
+                    continue
+                tr = [marker_track[m] for m in mates]
+                dc, dj = mean_dist(c, tr), mean_dist(j2, tr)
+                if dc is not None and dj is not None and (np.abs(dc - dj) <= o.late_std_mm).all():
+                    return True
+        return False
     for k in range(ms.n_markers):
         if k in marker_track or not template.present[k]:
             continue
@@ -278,7 +306,8 @@ def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOp
                 if both.sum() < o.late_min_frames:
                     continue
                 d = np.linalg.norm(track_pts[both][:, tr] - track_pts[both][:, [c]], axis=-1)
-                if (d.std(axis=0) <= o.late_std_mm).all() and (np.abs(d.mean(axis=0) - dt) <= tol).all():
+                if ((d.std(axis=0) <= o.late_std_mm).all() and (np.abs(d.mean(axis=0) - dt) <= tol).all()
+                        and not piece_of_labeled(int(c), k)):
                     ok.append(int(c))
             if not ok:
                 continue

@@ -102,7 +102,7 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 34 of the 40 cases (11 before the
+# Measured over 10 markers x 4 CMU trials: no false label in 35 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -124,6 +124,7 @@ ABSENT_CASES = [
     ("cmu_07_12.c3d", "LFWT"),           # 5.0 % / 70.0 % before: the same, the whole body shifted
     ("cmu_07_01.c3d", "RANK"),           # 97.5 % / 2.5 % before: RHEE taken for RANK
     ("cmu_07_12.c3d", "RANK"),           # 97.5 % / 2.5 % before: the same
+    ("cmu_06_01_probable.c3d", "RANK"),  # 98.9 % / 1.1 %: the heel, back after a gap, taken for it
     ("cmu_16_07.c3d", "LKNE"),
 ]
 
@@ -154,7 +155,9 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     1.5-2.0): the root hypothesis within the gap that the whole body fits best is tried too.
     Without RANK, the heel was taken for the ankle and the foot left its heel out (an absent
     ankle is charged to the shank and to the foot in the search): the ankle's track now moves to
-    the heel, the ankle absent and charged once, when that makes shank and foot cheaper."""
+    the heel, the ankle absent and charged once, when that makes shank and foot cheaper. And a
+    late piece of the heel (seen again after a gap, after the calibration window) no longer
+    takes the absent ankle's label: it keeps the heel's own distances to the foot markers."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg
