@@ -107,6 +107,10 @@ class MatchOptions:
         A shared marker's track moves to a bony marker the child segment left
         out (the shared marker then absent, charged once) when the two
         segments' scores drop by more than this (see ``_shared_repair``).
+    sibling_repair_gain : float
+        A segment scoring more than twice ``fail_penalty`` is solved before its
+        siblings, and that labeling kept when their total drops by more than
+        this (see ``_sibling_repair``).
     turn_penalty, max_turn_deg : float
         Score added to a trunk segment hypothesis (no left/right twin: thorax,
         head) whose orientation relative to its context segment is more than
@@ -200,6 +204,7 @@ class MatchOptions:
     absent_penalty: float = 12.0
     absent_gain: float = 30.0
     shared_repair_gain: float = 4.0
+    sibling_repair_gain: float = 4.0
     fail_penalty: float = 20.0
     max_candidates: int = 25
     max_hypotheses: int = 3000
@@ -1207,6 +1212,7 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
             mt.shape_weight = shape_weight
     state, segs = _order_repair(mt, template, state, segs)
     state, segs = _mirror_repair(mt, template, state, segs)
+    state, segs = _sibling_repair(mt, template, state, segs)
     state, segs = _shared_repair(mt, template, state, segs)
     mt.absent_pass = False
     tm, tc, mk, scale = state
@@ -1599,6 +1605,62 @@ def _order_repair(mt, template, state, segs):
                 state = st
                 for r in new_segs:
                     by_name[r.name] = r
+    return state, _in_order(ms, by_name)
+
+
+def _depth(ms, name):
+    d = 0
+    while ms.segment(name).parent:
+        name = ms.segment(name).parent
+        d += 1
+    return d
+
+
+def _sibling_repair(mt, template, state, segs):
+    """Solve a badly fitting segment before its siblings, and keep that when cheaper in all.
+
+    Siblings are solved one after the other, the largest subtree first, on the state their
+    elder siblings left: an arm raised beside the head may take a head marker for its elbow
+    (a fine upper arm), and the head, solved last, is left with points of a forearm (a
+    score of 77 for four markers). A segment scoring more than twice ``fail_penalty`` (what
+    a segment that cannot be matched at all costs; heads and thighs fitting another subject
+    often score 20-40) is solved first, then its siblings in their usual order; the labeling of all of them is kept when
+    its total is lower by ``sibling_repair_gain`` (a synthetic range of motion: 175.9 -> 106.0;
+    a real head without a clear fit, 91.5 -> 90.8, lost a marker that way).
+    """
+    ms = template.marker_set
+    by_name = {r.name: r for r in segs}
+    for par in ms.segments:
+        kids = _children_by_size(ms, par.name)
+        if len(kids) < 2:
+            continue
+        for first in kids[1:]:
+            r = by_name.get(first.name)
+            if r is None or r.score <= 2.0 * mt.o.fail_penalty:
+                continue
+            subs = [s for k in kids for s in _subtree(ms, k.name)]
+            if not all(s in by_name for s in subs):
+                continue
+            base = sum(by_name[s].score for s in subs)
+            st = state
+            for k in kids:
+                st = _clear_subtree(ms, st, k.name)
+            depth = _depth(ms, first.name)
+            total, new_segs = 0.0, []
+            for k in [first] + [k for k in kids if k is not first]:
+                got = _solve(mt, template, k.name, st, depth, base - total)
+                if got is None:
+                    break
+                c_total, st, c_segs = got
+                total += c_total
+                new_segs += c_segs
+            else:
+                if total < base - mt.o.sibling_repair_gain:
+                    log.debug("sibling repair, %s first among the children of %s: %.2f -> %.2f", first.name,
+                              par.name, base, total)
+                    state = st
+                    for q in new_segs:
+                        by_name[q.name] = q
     return state, _in_order(ms, by_name)
 
 

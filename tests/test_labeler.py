@@ -113,6 +113,22 @@ def test_ankle_that_is_there_keeps_its_label_when_the_heel_is_left_out():
     assert sc.correct >= 0.97, str(sc)
 
 
+def test_head_solved_before_an_arm_that_took_one_of_its_markers():
+    """In this synthetic range of motion the right arm, solved before the head (siblings go
+    largest subtree first), took LBHD for its elbow; the head, solved last, fitted only
+    points of the forearm (score 77; 71.9 % correct, 17.9 % false). A segment that fits that
+    badly is now solved before its siblings, and that labeling kept when cheaper in all: the
+    head is right (the right arm is still shifted: 83.7 % / 8.8 %)."""
+    tr = _trial(22, motion="rom", marker_set="pig", height_m=1.85)
+    ms = builtin_marker_set("pig")
+    x, truth = unlabeled_input(tr.points_mm, np.arange(ms.n_markers), rate_hz=tr.rate_hz, seed=22)
+    sc = score(label_trial(x, builtin_template("pig"), rate_hz=tr.rate_hz).assignment, truth, x, ms)
+    head = ("LFHD", "RFHD", "LBHD", "RBHD")
+    assert all(sc.per_marker_false.get(m, 0) == 0 for m in head), str(sc.per_marker_false)
+    assert all(sc.per_marker_missed.get(m, 0) <= 0.02 * x.shape[0] for m in head), str(sc.per_marker_missed)
+    assert sc.false <= 0.10, str(sc)
+
+
 def test_similarity_kdtree_baseline_runs_and_is_worse_on_a_moving_subject():
     tr = _trial(6, motion="rom", duration_s=4.0)
     ms = builtin_marker_set("cmu41")
