@@ -1591,21 +1591,28 @@ def _order_repair(mt, template, state, segs):
         base = sum(by_name[s].score for s in sub)
         st = _clear_subtree(ms, _clear_subtree(ms, state, seg_a), seg_b)
         depth = 1 if ms.segment(seg_a).parent == ms.root.name else 2
-        total, new_segs = 0.0, []
-        for name in (seg_b, seg_a):
-            got = _solve(mt, template, name, st, depth, base - total)
-            if got is None:
-                break
-            c_total, st, c_segs = got
-            total += c_total
-            new_segs += c_segs
-        else:
-            if total < base:
-                log.debug("order repair of %s/%s: %.2f -> %.2f", seg_a, seg_b, base, total)
-                state = st
-                for r in new_segs:
-                    by_name[r.name] = r
+        got = _solve_in_order(mt, template, (seg_b, seg_a), st, depth, base)
+        if got is not None and got[0] < base:
+            total, st, new_segs = got
+            log.debug("order repair of %s/%s: %.2f -> %.2f", seg_a, seg_b, base, total)
+            state = st
+            for r in new_segs:
+                by_name[r.name] = r
     return state, _in_order(ms, by_name)
+
+
+def _solve_in_order(mt, template, names, state, depth, budget):
+    """Solve these segments with their subtrees one after the other, each on the state the
+    previous left, within ``budget`` in all: (total, state, segments), or None."""
+    total, segs = 0.0, []
+    for name in names:
+        got = _solve(mt, template, name, state, depth, budget - total)
+        if got is None:
+            return None
+        c_total, state, c_segs = got
+        total += c_total
+        segs += c_segs
+    return total, state, segs
 
 
 def _depth(ms, name):
@@ -1645,22 +1652,15 @@ def _sibling_repair(mt, template, state, segs):
             st = state
             for k in kids:
                 st = _clear_subtree(ms, st, k.name)
-            depth = _depth(ms, first.name)
-            total, new_segs = 0.0, []
-            for k in [first] + [k for k in kids if k is not first]:
-                got = _solve(mt, template, k.name, st, depth, base - total)
-                if got is None:
-                    break
-                c_total, st, c_segs = got
-                total += c_total
-                new_segs += c_segs
-            else:
-                if total < base - mt.o.sibling_repair_gain:
-                    log.debug("sibling repair, %s first among the children of %s: %.2f -> %.2f", first.name,
-                              par.name, base, total)
-                    state = st
-                    for q in new_segs:
-                        by_name[q.name] = q
+            order = [first.name] + [k.name for k in kids if k is not first]
+            got = _solve_in_order(mt, template, order, st, _depth(ms, first.name), base)
+            if got is not None and got[0] < base - mt.o.sibling_repair_gain:
+                total, st, new_segs = got
+                log.debug("sibling repair, %s first among the children of %s: %.2f -> %.2f", first.name,
+                          par.name, base, total)
+                state = st
+                for q in new_segs:
+                    by_name[q.name] = q
     return state, _in_order(ms, by_name)
 
 

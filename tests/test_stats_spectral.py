@@ -384,14 +384,9 @@ def test_hierarchical_clusters_are_rigid_and_nested_in_parts(rom_clusters):
         assert len(set(rc.labels[idx])) == 1, b
 
 
-@pytest.mark.parametrize("n, visible", [(90, 0.9), (200, 0.1), (30, 0.1)])
-def test_many_or_sparse_tracks_give_the_plain_statistics(n, visible):
-    """The frame-by-frame path (many tracks, or few present at a time, as in a trial cut
-    into fragments) gives the NaN-masked mean and std of every pair."""
-    rng = np.random.default_rng(n)
-    p = rng.normal(0.0, 300.0, (60, n, 3))
-    p[rng.random((60, n)) > visible] = np.nan
-    got = DistanceStats(n).update(p)
+def _assert_plain_statistics(got, p):
+    """``got`` (DistanceStats) holds the NaN-masked count, mean and std of every pair of p;
+    returns the counts."""
     d = pairwise_distances(p)
     count = (~np.isnan(d)).sum(axis=0)
     np.testing.assert_array_equal(got.count_, count)
@@ -401,6 +396,17 @@ def test_many_or_sparse_tracks_give_the_plain_statistics(n, visible):
         want = np.where(count >= 2, np.nanstd(d, axis=0), np.nan)
     np.fill_diagonal(want, 0.0)
     np.testing.assert_allclose(got.std(), want, rtol=1e-9, atol=1e-9)
+    return count
+
+
+@pytest.mark.parametrize("n, visible", [(90, 0.9), (200, 0.1), (30, 0.1)])
+def test_many_or_sparse_tracks_give_the_plain_statistics(n, visible):
+    """The frame-by-frame path (many tracks, or few present at a time, as in a trial cut
+    into fragments) gives the NaN-masked mean and std of every pair."""
+    rng = np.random.default_rng(n)
+    p = rng.normal(0.0, 300.0, (60, n, 3))
+    p[rng.random((60, n)) > visible] = np.nan
+    count = _assert_plain_statistics(DistanceStats(n).update(p), p)
     assert (count >= 2).sum() > 2 * n  # not a degenerate comparison
 
 
@@ -418,13 +424,5 @@ def test_sparse_path_mixed_frames_and_updates_in_parts():
     vis[5] = False                        # empty
     p[~vis] = np.nan
     got = DistanceStats(n).update(p[:40]).update(p[40:])
-    d = pairwise_distances(p)
-    count = (~np.isnan(d)).sum(axis=0)
-    np.testing.assert_array_equal(got.count_, count)
-    with np.errstate(invalid="ignore"), warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        np.testing.assert_allclose(got.mean(), np.nanmean(d, axis=0), rtol=1e-12)
-        want = np.where(count >= 2, np.nanstd(d, axis=0), np.nan)
-    np.fill_diagonal(want, 0.0)
-    np.testing.assert_allclose(got.std(), want, rtol=1e-9, atol=1e-9)
+    _assert_plain_statistics(got, p)
     np.testing.assert_array_equal(got.mean(), got.mean().T)
