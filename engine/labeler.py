@@ -260,11 +260,13 @@ def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOp
     marker_track = {int(m): int(j) for j, m in enumerate(tm) if m >= 0}
     variable = set(ms.variable)
 
-    def mean_dist(c, tr):
+    def distances(c, tr):
+        # (frames, len(tr)) distances of track c to tracks tr where all are seen, or None when
+        # that is fewer than late_min_frames frames.
         both = present[:, c] & present[:, tr].all(axis=1)
         if both.sum() < o.late_min_frames:
             return None
-        return np.linalg.norm(track_pts[both][:, tr] - track_pts[both][:, [c]], axis=-1).mean(axis=0)
+        return np.linalg.norm(track_pts[both][:, tr] - track_pts[both][:, [c]], axis=-1)
 
     def piece_of_labeled(c, k):
         for m2, j2 in marker_track.items():
@@ -278,8 +280,9 @@ def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOp
                 if len(mates) < 2:
                     continue
                 tr = [marker_track[m] for m in mates]
-                dc, dj = mean_dist(c, tr), mean_dist(j2, tr)
-                if dc is not None and dj is not None and (np.abs(dc - dj) <= o.late_std_mm).all():
+                dc, dj = distances(c, tr), distances(j2, tr)
+                if (dc is not None and dj is not None
+                        and (np.abs(dc.mean(axis=0) - dj.mean(axis=0)) <= o.late_std_mm).all()):
                     return True
         return False
     for k in range(ms.n_markers):
@@ -302,10 +305,9 @@ def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOp
             tol = np.maximum(o.late_abs_mm, (0.5 if loose else o.late_rel) * dt)
             ok = []
             for c in unl:
-                both = present[:, c] & present[:, tr].all(axis=1)
-                if both.sum() < o.late_min_frames:
+                d = distances(c, tr)
+                if d is None:
                     continue
-                d = np.linalg.norm(track_pts[both][:, tr] - track_pts[both][:, [c]], axis=-1)
                 if ((d.std(axis=0) <= o.late_std_mm).all() and (np.abs(d.mean(axis=0) - dt) <= tol).all()
                         and not piece_of_labeled(int(c), k)):
                     ok.append(int(c))

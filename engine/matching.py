@@ -1698,6 +1698,9 @@ def _shared_repair(mt, template, state, segs):
                 continue
             c_idx = list(ms.segment_indices(seg.name))
             p_idx = list(ms.segment_indices(par))
+            p_anchor = {ms.index(x) for x in ms.segment(par).shared}
+            p_own = [k for k in p_idx if k not in p_anchor]
+            c_own = [k for k in c_idx if k not in p_idx]
             # Bony markers only: a variable one left out (a finger marker no calibration track
             # covers) is found later in its fragments.
             left = [b for b in c_idx if template.present[b] and mk[b] < 0 and not mt.variable[b]]
@@ -1706,13 +1709,11 @@ def _shared_repair(mt, template, state, segs):
                 if j < 0 or not left:
                     continue
                 # The parent from its own anchors (its markers unlabeled, those it shares with
-                # its parent kept), the child from the parent's labels.
-                p_anchor = {ms.index(x) for x in ms.segment(par).shared}
+                # its parent kept), the child from the parent's labels, with and without m.
                 mk_p = mk.copy()
-                mk_p[[k for k in p_idx if k not in p_anchor]] = -1
+                mk_p[p_own] = -1
                 tm_p = tm.copy()
-                tm_p[(tm_p >= 0) & np.isin(tm_p, [k for k in p_idx if k not in p_anchor])] = -1
-                tm_p[[t for t in np.flatnonzero(tm >= 0) if tm[t] in c_idx and tm[t] not in p_idx]] = -1
+                tm_p[np.isin(tm, p_own + c_own)] = -1
                 p_res = _segment_results(mt, par, mk_p, tm_p, scale)
                 p_old_lab = {k: int(mk[k]) for k in p_idx if mk[k] >= 0}
                 p_new_lab = {k: t for k, t in p_old_lab.items() if k != m}
@@ -1722,24 +1723,24 @@ def _shared_repair(mt, template, state, segs):
                     log.debug("shared repair %s on %s: the parent's labeling with and without it not both "
                               "among its %d best", ms.markers[m], par, len(p_res))
                     continue
+                mk_c = mk.copy()
+                mk_c[c_own] = -1
+                tm_c = tm.copy()
+                tm_c[np.isin(tm, c_own)] = -1
                 c_old_lab = {k: int(mk[k]) for k in c_idx if mk[k] >= 0}
+                c_old = next((r for r in _segment_results(mt, seg.name, mk_c, tm_c, scale)
+                              if r.tracks == c_old_lab), None)
+                mk_c[m], tm_c[j] = -1, -1
+                c_res_new = _segment_results(mt, seg.name, mk_c, tm_c, scale)
+                pen = mt.o.missing_penalty_variable if mt.variable[m] else mt.o.absent_penalty
                 best = None
                 for b in left:
-                    mk_c = mk.copy()
-                    mk_c[[k for k in c_idx if k not in p_idx]] = -1
-                    tm_c = tm.copy()
-                    tm_c[[t for t in np.flatnonzero(tm >= 0) if tm[t] in c_idx and tm[t] not in p_idx]] = -1
-                    c_res_old = _segment_results(mt, seg.name, mk_c, tm_c, scale)
-                    c_old = next((r for r in c_res_old if r.tracks == c_old_lab), None)
-                    mk_c[m], tm_c[j] = -1, -1
-                    c_res_new = _segment_results(mt, seg.name, mk_c, tm_c, scale)
                     c_new_lab = {**{k: t for k, t in c_old_lab.items() if k != m}, b: j}
                     c_new = next((r for r in c_res_new if r.tracks == c_new_lab), None)
                     if c_old is None or c_new is None:
                         log.debug("shared repair %s -> %s on %s: the child's labeling before or after not among "
                                   "its best", ms.markers[m], ms.markers[b], seg.name)
                         continue
-                    pen = (mt.o.missing_penalty_variable if mt.variable[m] else mt.o.absent_penalty)
                     old = p_old.score + c_old.score
                     new = p_new.score + c_new.score - pen
                     log.debug("shared repair %s -> %s on %s/%s: %.2f -> %.2f", ms.markers[m], ms.markers[b],
