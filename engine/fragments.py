@@ -307,6 +307,108 @@ def tracks_points(points_mm: np.ndarray, frags: Fragments, track: np.ndarray) ->
     return out, tmap
 
 
+def _near_equal_groups(count, mean_d, need, *, max_mean_mm=800.0, link_mm=3.0, min_mean_mm=20.0,
+                       max_size=12):
+    """Candidate groups of computed_tracks' axes test, every common point at once.
+
+    For each track o (the common point), its candidates are the tracks seen with it in at
+    least ``need`` sampled frames at a mean distance under max_mean_mm (count, mean_d: (n,
+    n); mean_d inf where never seen together).  Sorted by mean distance, runs of at least
+    three neighbours linked by means under link_mm apart (and over min_mean_mm) are the
+    groups; a long run (over max_size) is surface points, not axes.  A group needs a member
+    that shares sampled frames with two others (fragments of one marker, one after the
+    other, never do).
+
+    Yields (o, members, size) per common point with a group: members (G, max_size) int,
+    the tracks of each group (the first size (G,) of each row; the rest padding)."""
+    n = count.shape[0]
+    near = mean_d < max_mean_mm
+    cand = (count >= need) & near
+    np.fill_diagonal(cand, False)
+    rows = np.flatnonzero((near.sum(axis=1) >= 3) & (cand.sum(axis=1) >= 3))
+    if rows.size == 0:
+        return
+    mu = np.where(cand[rows], mean_d[rows], np.inf)
+    order = np.argsort(mu, axis=1, kind="stable")
+    ms_ = np.take_along_axis(mu, order, axis=1)
+    with np.errstate(invalid="ignore"):
+        link = (np.diff(ms_, axis=1) < link_mm) & (ms_[:, 1:] > min_mean_mm)
+    pad = np.zeros((rows.size, 1), dtype=bool)
+    edge = np.diff(np.concatenate([pad, link, pad], axis=1).astype(np.int8), axis=1)
+    r0, a = np.nonzero(edge == 1)
+    _, b = np.nonzero(edge == -1)
+    size = b - a + 1
+    ok = (size >= 3) & (size <= max_size)
+    r0, a, size = r0[ok], a[ok], size[ok]
+    if r0.size == 0:
+        return
+    slot = np.arange(max_size)
+    inside = slot[None] < size[:, None]                                        # (G, max_size)
+    members = np.where(inside, order[r0[:, None], np.minimum(a[:, None] + slot, n - 1)], 0)
+    co = (count[members[:, :, None], members[:, None, :]] > 0) & inside[:, :, None] & inside[:, None, :]
+    co[:, slot, slot] = False
+    keep = (co.sum(axis=2) >= 2).any(axis=1)
+    r0, size, members = r0[keep], size[keep], members[keep]
+    bounds = np.flatnonzero(np.diff(r0)) + 1                                 # r0 ascends
+    for lo, hi in zip(np.r_[0, bounds], np.r_[bounds, r0.size]):
+        yield int(rows[r0[lo]]), members[lo:hi], size[lo:hi]
+
+
+#: Frames on which computed_tracks screens a group's equal distances before all of them.
+_SCREEN_FRAMES = 24
+
+
+def _equal_distance_ends(q, o, ro, members, size, strict_mm):
+    """The members of each group at equal distances from o in every frame of ro.
+
+    Two members' distances from o are equal when their difference has a nanmean under
+    0.1 mm and a nanstd under strict_mm over the frames of ro where both are seen; a member
+    counts when it equals two others.  The pairs are screened on a few frames first: a pair
+    whose distances differ by tau or more in any frame fails over the frames they share
+    (N <= ro.size of them), since one such frame alone makes |mean| >= 0.1 or std >=
+    strict_mm (std >= |x_f - mean| / sqrt(N)); only the pairs left are measured on every
+    frame.
+
+    q : (f, n, 3) sampled frames; members, size : from _near_equal_groups.
+    Returns a list of (ends (k,) track indices, k >= 3, and their distances from o (ro.size,
+    k)), one per group with three or more such members."""
+    g_n, width = members.shape
+    slot = np.arange(width)
+    inside = slot[None] < size[:, None]                                         # (G, S)
+    cols = np.unique(members[inside])
+    loc = np.searchsorted(cols, members)                                        # (G, S); padding: any
+    probe = np.unique(np.linspace(0, ro.size - 1, min(ro.size, _SCREEN_FRAMES)).round().astype(int))
+    rp = ro[probe]
+    dp = np.linalg.norm(q[np.ix_(rp, cols)] - q[rp, o][:, None], axis=-1)      # (F, C)
+    tau = (0.1 + strict_mm * np.sqrt(ro.size)) * (1.0 + 1e-9)
+    sub = dp[:, loc]                                                            # (F, G, S)
+    with np.errstate(invalid="ignore"):
+        off = (np.abs(sub[:, :, :, None] - sub[:, :, None, :]) >= tau).any(axis=0)   # (G, S, S)
+    possible = ~off & inside[:, :, None] & inside[:, None, :]
+    possible[:, slot, slot] = False
+    groups_ok = ((possible.sum(axis=2) >= 2).sum(axis=1) >= 3)                 # 3 members, 2 equals each
+    if not groups_ok.any():
+        return []
+    g, x, y = np.nonzero(possible & np.triu(np.ones((width, width), dtype=bool), 1)[None]
+                         & groups_ok[:, None, None])
+    cx, cy = loc[g, x], loc[g, y]
+    dd = np.full((ro.size, cols.size), np.nan)
+    need = np.unique(np.concatenate([cx, cy]))
+    dd[:, need] = np.linalg.norm(q[np.ix_(ro, cols[need])] - q[ro, o][:, None], axis=-1)
+    mu_d, sd_d, _ = nan_mean_std(dd[:, cx] - dd[:, cy], axis=0)
+    with np.errstate(invalid="ignore"):
+        same = (sd_d < strict_mm) & (np.abs(mu_d) < 0.1)
+    n_same = np.ones((g_n, width), dtype=np.intp)                              # itself
+    np.add.at(n_same, (g[same], x[same]), 1)
+    np.add.at(n_same, (g[same], y[same]), 1)
+    out = []
+    for gi in np.flatnonzero(groups_ok):
+        mem = np.flatnonzero(inside[gi] & (n_same[gi] >= 3))
+        if mem.size >= 3:
+            out.append((cols[loc[gi, mem]], dd[:, loc[gi, mem]]))
+    return out
+
+
 @quiet_nan
 def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_count: int = 20,
                     max_samples: int = 150, body_radius_mm: float = 1500.0) -> np.ndarray:
@@ -391,79 +493,23 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # equal-distance test is exact, so that few frames do.
     need = min(min_count, max(2, q.shape[0] // 20))
     mean_d = np.where(np.isnan(mean), np.inf, mean)
-    not_self = ~np.eye(n, dtype=bool)
-    for o in range(n):
-        if not (mean_d[o] < 800.0).sum() >= 3:
-            continue
-        # Candidates: seen with o in at least `need` frames (st counts exactly those).
-        cand = np.flatnonzero((st.count_[o] >= need) & not_self[o] & (mean_d[o] < 800.0))
-        if cand.size < 3:
-            continue
+    for o, members, size in _near_equal_groups(st.count_, mean_d, need):
         ro = np.flatnonzero(seen[:, o])
-        # The mean distance over the sampled frames where both are seen (what st holds).
-        mu = mean_d[o, cand]
-        # Only candidates with a near-equal mean distance can match: sort and compare neighbours.
-        # Near, not equal: the means are over each candidate's own frames (fragments), and
-        # some exports scale a frame's axes from frame to frame (by a few mm).
-        order = np.argsort(mu)
-        ms_ = mu[order]
-        # Runs of neighbours linked by a near-equal mean (link i joins order[i] and order[i+1]).
-        link = np.concatenate([[False], (np.diff(ms_) < 3.0) & (ms_[1:] > 20.0), [False]])
-        edge = np.diff(link.astype(np.int8))
-        groups = [order[a:b + 1] for a, b in zip(np.flatnonzero(edge == 1), np.flatnonzero(edge == -1))
-                  if b - a >= 2]
-        # Equal distances need frames in common: a member must share sampled frames with two
-        # others (fragments of one marker, one after the other, never do).
-        kept = []
-        for g in groups:
-            if len(g) > 12:
-                continue          # a long chain of near-equal means: surface points, not axes
-            co = st.count_[np.ix_(cand[g], cand[g])] > 0
-            np.fill_diagonal(co, False)
-            if (co.sum(1) >= 2).any():
-                kept.append(g)
-        if kept:
-            # Distances from o to the candidates of these groups, over the frames with o.
-            used = np.unique(np.concatenate(kept))
-            dd = np.full((ro.size, cand.size), np.nan)
-            dd[:, used] = np.linalg.norm(q[np.ix_(ro, cand[used])] - q[ro, o][:, None], axis=-1)
-            # Per group, the nanmean and nanstd over the frames of every member's distance
-            # minus every other's: the groups of one size at once, in batches of about a
-            # million differences.
-            n_same = [None] * len(kept)
-            by_size: dict[int, list[int]] = {}
-            for gi, g in enumerate(kept):
-                by_size.setdefault(len(g), []).append(gi)
-            for width, gis in by_size.items():
-                gidx = np.array([kept[gi] for gi in gis])                              # (G, L)
-                step = max(1, 1_000_000 // max(ro.size * width * width, 1))
-                for b0 in range(0, len(gis), step):
-                    sub_all = dd[:, gidx[b0:b0 + step]]                                 # (f, G, L)
-                    mu_d, sd_d, _ = nan_mean_std(sub_all[:, :, :, None] - sub_all[:, :, None, :], axis=0)
-                    with np.errstate(invalid="ignore"):
-                        same_b = (sd_d < strict_mm) & (np.abs(mu_d) < 0.1)            # (G, L, L)
-                    same_b[:, np.arange(width), np.arange(width)] = True
-                    for j, gi in enumerate(gis[b0:b0 + step]):
-                        n_same[gi] = same_b[j].sum(1)
-        for gi, g in enumerate(kept):
-            sub = dd[:, g]
-            members = np.flatnonzero(n_same[gi] >= 3)
-            if members.size >= 3:
-                ends = cand[np.array(g)[members]]
-                flagged[ends] = True
-                # Ends of orthonormal axes (pairwise sqrt(2) times as far apart as from the
-                # common point, in every frame): the common point is the computed frame's
-                # origin. Some exports scale a frame's axes from frame to frame, so the test
-                # is per frame, not on mean distances.
-                qe = q[np.ix_(ro, ends)]
-                radius = np.nanmean(sub[:, members], axis=1)                        # (f,)
-                pair = np.linalg.norm(qe[:, :, None] - qe[:, None], axis=-1)         # (f, k, k)
-                with np.errstate(invalid="ignore"):
-                    dev = np.nanmax(np.abs(pair - np.sqrt(2.0) * radius[:, None, None]), axis=0)
-                square = np.where(np.isnan(dev), False, dev < 0.5)
-                np.fill_diagonal(square, False)
-                if square.sum() >= 2:
-                    flagged[o] = True
+        for ends, d_ends in _equal_distance_ends(q, o, ro, members, size, strict_mm):
+            flagged[ends] = True
+            # Ends of orthonormal axes (pairwise sqrt(2) times as far apart as from the
+            # common point, in every frame): the common point is the computed frame's
+            # origin. Some exports scale a frame's axes from frame to frame, so the test
+            # is per frame, not on mean distances.
+            qe = q[np.ix_(ro, ends)]
+            radius = np.nanmean(d_ends, axis=1)                                  # (f,)
+            pair = np.linalg.norm(qe[:, :, None] - qe[:, None], axis=-1)         # (f, k, k)
+            with np.errstate(invalid="ignore"):
+                dev = np.nanmax(np.abs(pair - np.sqrt(2.0) * radius[:, None, None]), axis=0)
+            square = np.where(np.isnan(dev), False, dev < 0.5)
+            np.fill_diagonal(square, False)
+            if square.sum() >= 2:
+                flagged[o] = True
     # Lone exact pairs: a marker and a point computed at a fixed offset from it. Such points
     # (joint centres, segment origins) lie inside the body, the marker on the skin: the member
     # nearer the body's centre (median of the remaining tracks) is the computed one.

@@ -10,8 +10,10 @@ the number of such frames.
 
 from __future__ import annotations
 
+import heapq
+
 import numpy as np
-from scipy.spatial.distance import cdist
+from scipy.spatial.distance import pdist
 
 __all__ = ["DistanceStats", "distance_std", "pairwise_distances"]
 
@@ -67,7 +69,6 @@ class DistanceStats:
         self._shift = np.full((n, n), np.nan)
         self._s1 = np.zeros((n, n))
         self._s2 = np.zeros((n, n))
-        self._shift_full = False      # every pair has its shift
 
     def update(self, points_mm: np.ndarray) -> "DistanceStats":
         """Add frames.
@@ -88,24 +89,13 @@ class DistanceStats:
         n_seen = seen.sum(axis=1)
         if p.shape[0] and (n > 64 or float(np.mean(n_seen)) < 0.3 * n):
             # Many tracks, or sparse frames (a trial cut into fragments: hundreds of columns,
-            # a few dozen present at a time): only the pairs present in a frame are computed
-            # and added (the dense (frames, n, n, 3) arrays below would cost tens of times
-            # more).
-            full = n_seen == n
-            for f in np.flatnonzero(full):
-                # Every track present (hundreds of computed points in every frame): whole
-                # matrices, no fancy indexing (the same sums, three times faster).
-                d = cdist(p[f], p[f])
-                if not self._shift_full:
-                    fresh = np.isnan(self._shift)
-                    self._shift[fresh] = d[fresh]
-                    self._shift_full = True
-                d -= self._shift
-                self._s1 += d
-                d *= d
-                self._s2 += d
-                self.count_ += 1
-            self._update_sparse(p, seen, n_seen, np.flatnonzero((n_seen > 0) & ~full))
+            # a few dozen present at a time): the dense (frames, n, n, 3) arrays below would
+            # cost tens of times more.  A few dozen at a time: the pairs present in each
+            # frame; more: tracks packed into lanes.
+            if n_seen.max() <= self._SPARSE_MAX_PRESENT:
+                self._update_sparse(p, seen, n_seen, np.flatnonzero(n_seen > 0))
+            else:
+                self._update_lanes(p, seen)
             return self
         # Chunks of frames small enough that the (chunk, n, n, 3) difference array stays
         # around 40 MB, whatever the number of tracks.
@@ -123,6 +113,106 @@ class DistanceStats:
             self._s2 += (x * x).sum(axis=0)
             self.count_ += ok.sum(axis=0)
         return self
+
+    def _update_lanes(self, p, seen):
+        """Add the frames of p, tracks packed into *lanes* (many tracks, or a trial cut into
+        fragments: hundreds of columns, a few dozen present at a time).
+
+        A lane holds tracks whose spans (first to last frame present) do not overlap, one
+        after the other, so that there are about as many lanes as tracks present at a time
+        (greedy interval partitioning).  Frame by frame, the distances of every pair of lanes
+        are summed into per-lane-pair accumulators (condensed, upper triangle); while
+        neither lane changes track, the pair of tracks does not change either.  When a lane
+        changes track, the sums of its pairs are handed to their pair of tracks and its
+        accumulators start afresh.  A pair of tracks shares one such stretch at most, so
+        every pair's sums come from one hand-over per update; per frame the cost is that of
+        one ``pdist`` of the lanes (about 10x less than gathering the pairs present in every
+        frame on 300 frames of 660 fragment columns)."""
+        n = self.n_tracks
+        f_n = p.shape[0]
+        ii = np.arange(n)
+        diag = seen.sum(axis=0)
+        self.count_[ii, ii] += diag
+        self._shift[ii[diag > 0], ii[diag > 0]] = 0.0
+        cols = np.flatnonzero(diag > 0)
+        if cols.size < 2:
+            return
+        first = np.argmax(seen[:, cols], axis=0)
+        last = f_n - 1 - np.argmax(seen[::-1, cols], axis=0)
+        # Greedy interval partitioning, tracks in order of their first frame.
+        lane_end: list = []                       # heap of (last frame, lane)
+        lane_of = np.empty(cols.size, dtype=np.intp)
+        n_lanes = 0
+        for i in np.argsort(first, kind="stable"):
+            if lane_end and lane_end[0][0] < first[i]:
+                _, lane = heapq.heapreplace(lane_end, (int(last[i]), lane_end[0][1]))
+            else:
+                lane = n_lanes
+                n_lanes += 1
+                heapq.heappush(lane_end, (int(last[i]), lane))
+            lane_of[i] = lane
+        if n_lanes < 2:
+            return
+        colmap = np.full((f_n, n_lanes), -1, dtype=np.intp)        # track in each lane, per frame
+        for i in range(cols.size):
+            colmap[first[i]:last[i] + 1, lane_of[i]] = cols[i]
+        q = np.where((colmap >= 0)[..., None], p[np.arange(f_n)[:, None], np.maximum(colmap, 0)], np.nan)
+        n_pairs = n_lanes * (n_lanes - 1) // 2
+        la, lb = np.triu_indices(n_lanes, 1)
+        # cidx[l, m]: condensed index of lanes l != m.
+        cidx = np.full((n_lanes, n_lanes), -1, dtype=np.intp)
+        cidx[la, lb] = np.arange(n_pairs)
+        cidx[lb, la] = cidx[la, lb]
+        a1 = np.zeros(n_pairs)
+        a2 = np.zeros(n_pairs)
+        ac = np.zeros(n_pairs, dtype=np.int64)
+        sh = np.full(n_pairs, np.nan)
+        s1, s2, cnt, shift = self._s1, self._s2, self.count_, self._shift
+
+        def hand_over(idx, lanes_cols):
+            idx = idx[ac[idx] > 0]
+            if idx.size == 0:
+                return
+            ca, cb = lanes_cols[la[idx]], lanes_cols[lb[idx]]
+            c = ac[idx]
+            old = shift[ca, cb]
+            delta = np.where(np.isnan(old), 0.0, sh[idx] - old)
+            base = np.where(np.isnan(old), sh[idx], old)
+            add1 = a1[idx] + c * delta
+            add2 = a2[idx] + 2.0 * delta * a1[idx] + c * delta * delta
+            for x, y in ((ca, cb), (cb, ca)):
+                s1[x, y] += add1
+                s2[x, y] += add2
+                cnt[x, y] += c
+                shift[x, y] = base
+            a1[idx] = 0.0
+            a2[idx] = 0.0
+            ac[idx] = 0
+            sh[idx] = np.nan
+
+        switch = np.zeros((f_n, n_lanes), dtype=bool)
+        switch[1:] = colmap[1:] != colmap[:-1]
+        for f in range(f_n):
+            sw = np.flatnonzero(switch[f])
+            if sw.size:
+                rows = cidx[sw]
+                hand_over(np.unique(rows[rows >= 0]), colmap[f - 1])
+            d = pdist(q[f])
+            fresh = np.isnan(sh)
+            fresh &= ~np.isnan(d)
+            sh[fresh] = d[fresh]
+            d -= sh
+            ok = ~np.isnan(d)
+            np.nan_to_num(d, copy=False, nan=0.0)
+            a1 += d
+            d *= d
+            a2 += d
+            ac += ok
+        hand_over(np.arange(n_pairs), colmap[f_n - 1])
+
+    #: Most tracks present in a frame for the sparse update (more: lanes, which cost
+    #: 3-4x less from about a hundred at a time on, and 2x more with 40).
+    _SPARSE_MAX_PRESENT = 64
 
     #: Pairs per batch of the sparse update (a few tens of MB of temporaries).
     _SPARSE_BATCH_PAIRS = 1_000_000

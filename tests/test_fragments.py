@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -327,3 +329,56 @@ def test_computed_tracks_group_with_gaps_and_sizes(computed_scene):
     assert not computed_tracks(c)[:41].any()
     assert computed_tracks(np.zeros((10, 1, 3))).shape == (1,)
     assert not computed_tracks(np.full((10, 3, 3), NAN)).any()
+
+
+def _equal_distance_ends_plain(q, o, ro, members, size, strict_mm):
+    """_equal_distance_ends without its screen: every pair of every group over every frame."""
+    out = []
+    for g, k in zip(members, size):
+        g = g[:k]
+        d = np.linalg.norm(q[np.ix_(ro, g)] - q[ro, o][:, None], axis=-1)             # (f, k)
+        diff = d[:, :, None] - d[:, None, :]
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            same = (np.nanstd(diff, axis=0) < strict_mm) & (np.abs(np.nanmean(diff, axis=0)) < 0.1)
+        np.fill_diagonal(same, True)
+        mem = np.flatnonzero(same.sum(axis=1) >= 3)
+        if mem.size >= 3:
+            out.append((g[mem], d[:, mem]))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_equal_distance_screen_keeps_what_every_frame_keeps(seed):
+    """The few-frame screen of computed_tracks' axes test drops no group that the test over
+    every frame keeps: points around a common one whose distances differ from a reference by
+    nothing, by a constant under and over the 0.1 mm mean limit, by noise under and over the
+    std limit, by a single spike (seen or not by the screen), with gaps."""
+    from kdlabel.engine.fragments import _equal_distance_ends
+
+    rng = np.random.default_rng(seed)
+    f = 120
+    o = rng.normal(0.0, 200.0, (f, 3))
+    radius = 150.0 + 5.0 * np.sin(np.arange(f) / 9.0)
+    offsets = [np.zeros(f), np.zeros(f), np.full(f, 0.05), np.full(f, 0.15),
+               rng.normal(0.0, 0.004, f), rng.normal(0.0, 0.03, f), np.zeros(f), np.zeros(f)]
+    offsets[6][rng.integers(f)] = 0.5                # a spike in one frame
+    offsets[7][::7] = 0.3
+    dirs = rng.normal(size=(len(offsets), f, 3))
+    dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+    pts = o[None] + (radius[None, :, None] + np.array(offsets)[:, :, None]) * dirs
+    q = np.concatenate([o[:, None], np.swapaxes(pts, 0, 1)], axis=1)                   # (f, 9, 3)
+    q[rng.random(q.shape[:2]) < 0.1] = NAN
+    q[:, 0][rng.random(f) < 0.05] = NAN
+    ro = np.flatnonzero(~np.isnan(q[:, 0, 0]))
+    groups = [rng.permutation(np.arange(1, 9))[:rng.integers(3, 9)] for _ in range(12)]
+    size = np.array([len(g) for g in groups])
+    members = np.zeros((len(groups), 12), dtype=int)
+    for i, g in enumerate(groups):
+        members[i, :len(g)] = g
+    got = _equal_distance_ends(q, 0, ro, members, size, 0.0125)
+    want = _equal_distance_ends_plain(q, 0, ro, members, size, 0.0125)
+    assert len(want) > 0
+    assert [sorted(e.tolist()) for e, _ in got] == [sorted(e.tolist()) for e, _ in want]
+    for (e1, d1), (e2, d2) in zip(got, want):
+        np.testing.assert_array_equal(d1[:, np.argsort(e1)], d2[:, np.argsort(e2)])

@@ -410,6 +410,31 @@ def test_many_or_sparse_tracks_give_the_plain_statistics(n, visible):
     assert (count >= 2).sum() > 2 * n  # not a degenerate comparison
 
 
+def test_lanes_of_fragments_give_the_plain_statistics():
+    """Many tracks present at a time, cut into fragments that end and start (each in a column
+    of its own, lanes reused), some with gaps of their own, added in two updates that split
+    fragments: the lane path gives the plain statistics of every pair."""
+    rng = np.random.default_rng(11)
+    n_frames, n_markers = 80, 90
+    cols = []
+    for _ in range(n_markers):
+        x = rng.normal(0.0, 300.0, (n_frames, 3))
+        cuts = np.sort(rng.choice(np.arange(5, n_frames - 5), size=rng.integers(0, 4), replace=False))
+        for a, b in zip(np.r_[0, cuts], np.r_[cuts, n_frames]):
+            col = np.full((n_frames, 3), np.nan)
+            col[a:b] = x[a:b]
+            cols.append(col)
+    p = np.stack(cols, axis=1)
+    p[rng.random(p.shape[:2]) < 0.05] = np.nan              # gaps inside fragments
+    p = p[:, rng.permutation(p.shape[1])]
+    n = p.shape[1]
+    assert (~np.isnan(p[..., 0])).sum(axis=1).max() > DistanceStats._SPARSE_MAX_PRESENT
+    got = DistanceStats(n).update(p[:33]).update(p[33:])
+    count = _assert_plain_statistics(got, p)
+    np.testing.assert_array_equal(got.mean(), got.mean().T)
+    assert (count[~np.eye(n, dtype=bool)] == 0).sum() > n     # fragments of one marker never meet
+
+
 def test_sparse_path_mixed_frames_and_updates_in_parts():
     """Frames with every track present, frames with a few, frames with one track alone and
     empty frames, added in two updates, give the plain statistics (the sparse path stacks the
