@@ -145,6 +145,60 @@ def _pos(points, frags, frag_ids, t):
     return out
 
 
+class _DirectFits:
+    """stitch_fragments' partner fits made before its loop: ``fits[k, t1]`` is (row, gone):
+    row (-1: no fit) into ``pred`` (where the fit of fragment k's partners between its last
+    frame and frame t1 carries k's last point) and ``rms``; gone: the partners whose own
+    fragment no longer covers t1 (the fit holds when none of their tracks covers t1)."""
+
+    def __init__(self, index, pred, rms, fitted, partners, gone):
+        self._index, self.pred, self.rms = index, pred, rms
+        self._fitted, self._partners, self._gone = fitted, partners, gone
+
+    def __getitem__(self, key):
+        b = self._index.get(key)
+        if b is None:
+            return -1, None
+        return (b if self._fitted[b] else -1), self._partners[b, self._gone[b]]
+
+
+def _direct_fits(p, frags: Fragments, partners, start_times, max_gap, n_partners) -> _DirectFits:
+    """For every fragment end k with partners and every frame t1 within max_gap of it where
+    fragments start: the rigid fit of k's partners still seen at t1 in their own fragment,
+    all in one batch (see stitch_fragments)."""
+    ks = np.array(sorted(partners), dtype=np.intp)
+    starts = np.asarray(start_times, dtype=np.intp)
+    if ks.size == 0 or starts.size == 0:
+        return _DirectFits({}, None, None, None, None, None)
+    stop = frags.stop[ks]
+    lo = np.searchsorted(starts, stop)
+    hi = np.searchsorted(starts, stop + max_gap - 1, side="right")
+    n_t = np.maximum(hi - lo, 0)
+    which = np.repeat(np.arange(ks.size), n_t)
+    if which.size == 0:
+        return _DirectFits({}, None, None, None, None, None)
+    offset = np.arange(which.size) - np.repeat(np.cumsum(n_t) - n_t, n_t)
+    t1 = starts[lo[which] + offset]
+    k = ks[which]
+    pk = np.full((ks.size, n_partners), -1, dtype=np.intp)
+    for i, kk in enumerate(ks):
+        q = partners[int(kk)][0]
+        pk[i, :len(q)] = q
+    pq = pk[which]                                                                # (B, P)
+    valid = pq >= 0
+    col = frags.column[np.maximum(pq, 0)]
+    t0 = frags.stop[k] - 1
+    src = np.where(valid[..., None], p[t0[:, None], col], np.nan)
+    covers = valid & (frags.id_map[t1[:, None], col] == pq)
+    dst = np.where(covers[..., None], p[t1[:, None], col], np.nan)
+    r, t, s, rms = fit_transform(src, dst)
+    last = p[t0, frags.column[k]]
+    pred = apply_transform(r, t, s, last[:, None])[:, 0]
+    fitted = ~np.isnan(rms)
+    index = dict(zip(zip(k.tolist(), t1.tolist()), range(which.size)))
+    return _DirectFits(index, pred, rms, fitted, pq, valid & ~covers)
+
+
 def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float, max_gap_s: float = 0.5,
                      gate_mm: float = 20.0, history_s: float = 0.5, n_partners: int = 6,
                      partner_std_mm: float = 8.0) -> np.ndarray:
@@ -209,11 +263,6 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
     for k in range(nf):
         end_at.setdefault(int(frags.stop[k]), []).append(k)
 
-    # Track id of the fragment currently covering a column at a frame (to follow partners across their own gaps).
-    def track_pos(tr_frag_last, t):
-        # position at t of the track whose fragment (as recorded) is tr_frag_last, following stitches.
-        return None
-
     frag_track = track  # alias, updated in place
     # Map track -> list of fragments (to look up a partner track's position at t1).
     members: dict[int, list[int]] = {k: [k] for k in range(nf)}
@@ -225,6 +274,8 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
             if frags.stop[k] <= t:
                 break
         return None
+
+    fits = _direct_fits(p, frags, partners, sorted(t for t in by_start if t > 0), max_gap, n_partners)
 
     for t1 in sorted(set(by_start) | set(end_at)):
         for k in end_at.get(t1, ()):
@@ -241,12 +292,20 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
             continue
         pred = np.full((len(cands), 3), np.nan)
         tol = np.full(len(cands), gate_mm)
-        # The partners at the end of each candidate and where they are now: one batched fit.
+        # Where the partners at the end of each candidate are now (a partner that ended since
+        # is followed along its track): fitted before the loop when every partner seen now
+        # is still its own fragment; otherwise here, the candidates of this frame at once.
         src = np.full((len(cands), n_partners, 3), np.nan)
         dst = np.full((len(cands), n_partners, 3), np.nan)
         fit_rows = []
         for i, tr in enumerate(cands):
             k = dormant[tr]
+            row, gone = fits[k, t1]
+            if gone is not None and not any(pos_of_track(int(frag_track[q]), t1) is not None for q in gone):
+                if row >= 0:
+                    pred[i] = fits.pred[row]
+                    tol[i] = gate_mm + 2.0 * fits.rms[row] + partners[k][2]
+                continue
             t0 = frags.stop[k] - 1
             n_ok = 0
             for q in partners[k][0]:

@@ -14,12 +14,13 @@ with scikit-learn's KMeans for the embedding step.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import eigh
 from sklearn.cluster import KMeans
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 __all__ = ["self_tuning_affinity", "njw_spectral", "RigidClusters", "hierarchical_rigid_clusters"]
 
@@ -67,6 +68,13 @@ def self_tuning_affinity(std_mm: np.ndarray, *, k_neighbors: int = 5, floor_mm: 
     return a
 
 
+@functools.lru_cache(maxsize=1)
+def _threadpools() -> ThreadpoolController:
+    """The process's thread pools, found once (finding them costs about 1.3 ms, more than a
+    clustering step; threadpool_limits would look for them on every call)."""
+    return ThreadpoolController()
+
+
 def njw_spectral(affinity: np.ndarray, n_clusters: int, *, random_state=0, n_init: int = 3) -> np.ndarray:
     """Ng–Jordan–Weiss spectral clustering of a precomputed affinity.
 
@@ -94,7 +102,7 @@ def njw_spectral(affinity: np.ndarray, n_clusters: int, *, random_state=0, n_ini
     y = vecs / np.where(norms > 0, norms, 1.0)
     km = KMeans(n_clusters=n_clusters, n_init=n_init, random_state=random_state)
     # Tiny problems: a BLAS thread pool costs ~10x the work itself.
-    with threadpool_limits(1):
+    with _threadpools().limit(limits=1):
         return km.fit_predict(y)
 
 
