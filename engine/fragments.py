@@ -127,13 +127,12 @@ def find_fragments(points_mm: np.ndarray, *, max_jump_mm: float | None = None) -
     cum = np.cumsum(bt.ravel()).reshape(bt.shape) - 1
     id_map = np.where(present.T, cum, -1).T.astype(np.int32)
     fc, fs = np.nonzero(bt)
-    n_frag = fc.size
-    stop = np.zeros(n_frag, dtype=np.int64)
-    if n_frag:
-        fr = np.nonzero(present.T)
-        ids = id_map.T[fr]
-        np.maximum.at(stop, ids, fr[1] + 1)
-    return Fragments(column=fc.astype(np.int64), start=fs.astype(np.int64), stop=stop, id_map=id_map)
+    # A fragment's last sample: present, and the next sample is missing or begins another.
+    end = present.copy()
+    end[:-1] &= ~present[1:] | begin[1:]
+    _, fe = np.nonzero(end.T)                  # the same column-major order as the beginnings
+    return Fragments(column=fc.astype(np.int64), start=fs.astype(np.int64), stop=fe.astype(np.int64) + 1,
+                     id_map=id_map)
 
 
 def _pos(points, frags, frag_ids, t):

@@ -283,8 +283,8 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
     missing = missing.T  # (n_frames, n_points)
     raw = np.ascontiguousarray(points[:3].transpose(2, 1, 0), dtype=np.float64)
     residuals = np.ascontiguousarray(res_pf.T, dtype=np.float64)
-    raw[missing] = np.nan
-    residuals[missing] = -1.0
+    np.copyto(raw, np.nan, where=missing[..., None])    # (boolean-mask assignment: 10x slower)
+    np.copyto(residuals, -1.0, where=missing)
 
     labels = _chunked_strings(point_params, "LABELS")
     if len(labels) != n_points:
@@ -896,7 +896,7 @@ def _check_points(
             f"{path}: {name} contains infinite values (expected finite "
             f"coordinates or NaN for missing)"
         )
-    missing = np.isnan(raw).any(axis=2)
+    missing = np.isnan(raw[..., 0]) | np.isnan(raw[..., 1]) | np.isnan(raw[..., 2])
     if residuals is None:
         res = np.zeros((n_frames, n_labels))
     else:

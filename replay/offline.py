@@ -351,7 +351,8 @@ def labeled_output(
     marker_res[f, k] = res[f, c]
     used = np.zeros((n_frames, n_cols), dtype=bool)
     used[f, c] = True
-    present = ~np.isnan(raw).any(axis=2)
+    # Per coordinate: np.isnan(raw).any(axis=2) reduces over a tiny last axis, 5x slower.
+    present = ~(np.isnan(raw[..., 0]) | np.isnan(raw[..., 1]) | np.isnan(raw[..., 2]))
     unused = present & ~used
     if usable is not None:
         unused &= np.asarray(usable, dtype=bool)[None, :]
