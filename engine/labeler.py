@@ -91,6 +91,9 @@ class LabelOptions:
         :class:`LabelingError`.
     max_iter : int
         Rounds of fragment assignment.
+    model_frames : int
+        Frames (evenly spaced over those labeled) the subject model is fitted
+        on (see :meth:`SubjectModel.fit`'s ``max_frames``).
     assign_fragments : bool
         After calibration, label the fragments the calibration did not see
         (from a subject model fitted on the labeled tracks).  False labels
@@ -128,6 +131,7 @@ class LabelOptions:
     min_partners: int = 2
     min_fraction: float = 0.3
     max_iter: int = 4
+    model_frames: int = 200
     assign_fragments: bool = True
     assign_segments: bool = True
     segment_min_frames: int = 10
@@ -761,7 +765,7 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
                        computed)
     lab = _gather(p, assign)
     fb = _template_fallback(template, cal.match.scale)
-    model = SubjectModel.fit(lab, fallback=fb)
+    model = SubjectModel.fit(lab, fallback=fb, max_frames=o.model_frames)
     smp = _Samples(p, frags)
     last: dict = {}
     before = set(np.unique(frag_label[frag_label >= 0]).tolist())
@@ -769,13 +773,13 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     if set(np.unique(frag_label[frag_label >= 0]).tolist()) - before:
         # Markers first seen outside the calibration: refit on everything labeled, one more pass.
         assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
-        model = SubjectModel.fit(_gather(p, assign), fallback=fb)
+        model = SubjectModel.fit(_gather(p, assign), fallback=fb, max_frames=o.model_frames)
         frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp,
                                                   last)
     if o.assign_segments and _assign_segments(p, frags, frag_label, frag_conf, template, o):
         # Whole segments found again: the subject model follows them from there.
         assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
-        model = SubjectModel.fit(_gather(p, assign), fallback=fb)
+        model = SubjectModel.fit(_gather(p, assign), fallback=fb, max_frames=o.model_frames)
         frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp,
                                                   last)
     assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
