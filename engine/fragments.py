@@ -552,6 +552,13 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     need = min(min_count, max(2, q.shape[0] // 20))
     mean_d = np.where(np.isnan(mean), np.inf, mean)
     for o, members, size in _near_equal_groups(st.count_, mean_d, need):
+        if flagged[o]:
+            # A group of flagged points around a flagged one can flag nothing new.
+            inside = np.arange(members.shape[1])[None] < size[:, None]
+            new = (~flagged[members] & inside).any(axis=1)
+            if not new.any():
+                continue
+            members, size = members[new], size[new]
         ro = np.flatnonzero(seen[:, o])
         for ends, d_ends in _equal_distance_ends(q, o, ro, members, size, strict_mm):
             flagged[ends] = True
