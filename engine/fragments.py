@@ -23,7 +23,7 @@ __all__ = ["Fragments", "remove_duplicates", "find_fragments", "stitch_fragments
            "computed_tracks"]
 
 
-def remove_duplicates(points_mm: np.ndarray, *, tol_mm: float = 0.5) -> tuple[np.ndarray, int]:
+def remove_duplicates(points_mm: np.ndarray, *, tol_mm: float = 0.5, copy: bool = True) -> tuple[np.ndarray, int]:
     """Blank out coincident duplicate points.
 
     Some files hold the same physical point twice in one frame (two columns
@@ -36,14 +36,17 @@ def remove_duplicates(points_mm: np.ndarray, *, tol_mm: float = 0.5) -> tuple[np
     tol_mm : float
         Points closer than this (per coordinate, after rounding to this
         grid) count as the same.
+    copy : bool, default=True
+        False: blank the duplicates in *points_mm* itself when it is a
+        float64 array (the caller's own copy).
 
     Returns
     -------
     points : ndarray of shape (n_frames, n_columns, 3)
-        A copy with duplicates removed.
+        A copy with duplicates removed (*points_mm* itself with ``copy=False``).
     n_removed : int
     """
-    p = np.array(points_mm, dtype=float, copy=True)
+    p = np.array(points_mm, dtype=float, copy=True) if copy else np.asarray(points_mm, dtype=float)
     if p.ndim != 3 or p.shape[1] < 2:
         return p, 0
     # Two points can only coincide in a frame where two of them share one key computed from

@@ -213,8 +213,9 @@ def _validate_points(points_mm, rate_hz):
         raise LabelingError(f"points: the trial has no data ({p.shape[0]} frames, {p.shape[1]} points)")
     if not np.isfinite(rate_hz) or rate_hz <= 0:
         raise LabelingError(f"rate_hz: expected a positive frame rate, got {rate_hz!r}")
-    p = np.where(np.isfinite(p), p, np.nan)
-    if np.isnan(p).all():
+    finite = np.isfinite(p)
+    p = np.where(finite, p, np.nan)                 # a copy: the labeler's own
+    if not finite.any():
         raise LabelingError("points: every sample is missing")
     return p
 
@@ -730,14 +731,13 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
         return _label_similarity(p, template, timings, t0)
     n_frames, n_cols = p.shape[:2]
     n_markers = template.marker_set.n_markers
-    p, n_dup = remove_duplicates(p)
+    p, n_dup = remove_duplicates(p, copy=False)     # p is _validate_points' copy
     # Model outputs take no part in calibration and never take a label. Detected on the
     # input columns, before stitching could blend a computed point into a marker's track.
     computed = (computed_tracks(p, std_mm=o.computed_std_mm, max_samples=300, min_count=25) if o.computed_std_mm
                 else np.zeros(n_cols, dtype=bool))
     if computed.any():
-        p = p.copy()
-        p[:, computed] = np.nan
+        p[:, computed] = np.nan                      # p is the labeler's own copy
     max_jump = 250.0 * 120.0 / rate_hz
     frags = find_fragments(p, max_jump_mm=max_jump)
     track = stitch_fragments(p, frags, rate_hz=rate_hz, max_gap_s=o.max_gap_s)
