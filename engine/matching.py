@@ -30,6 +30,7 @@ heel taken for the ankle) loses when its children fail to fit.
 
 from __future__ import annotations
 
+import functools
 import heapq
 import logging
 from operator import itemgetter
@@ -288,6 +289,15 @@ class ArticulatedMatch:
     score: float = np.inf
 
 
+@functools.lru_cache(maxsize=64)
+def _triu(k: int):
+    """np.triu_indices(k, 1), read-only (asked for by every batch of hypotheses)."""
+    a, b = np.triu_indices(k, 1)
+    a.setflags(write=False)
+    b.setflags(write=False)
+    return a, b
+
+
 def _hyp_array(hyps):
     """Hypotheses (dicts template index -> track, -1 missing) as an array.
 
@@ -380,7 +390,7 @@ class _Matcher:
     def _fit_batch(self, shape, trs, weights):
         """Similarity fits of one template sub-shape onto H track tuples, per frame."""
         x = np.moveaxis(self.x[:, trs], 0, 1)              # (H, n_s, k, 3)
-        return fit_transform(np.broadcast_to(shape, x.shape), x, scale=True, weights=weights), x
+        return fit_transform(np.broadcast_to(shape, x.shape), x, scale=True, weights=weights, compute_rms=False), x
 
     def _shape_costs(self, sm, idx, trs, weights, scale, parent_c):
         """Shape and side costs for H hypotheses with the same template subset idx.
@@ -398,7 +408,7 @@ class _Matcher:
             sc = scale if scale else 1.0
             cost = weights.min() * np.abs(np.log(np.maximum(d_obs, 1e-6) / max(sc * d_t, 1e-6))) * 0.25
             return cost / self.shape_weight, np.zeros(h), None
-        (r, t, s, rms), x = self._fit_batch(shape, trs, weights)
+        (r, t, s, _), x = self._fit_batch(shape, trs, weights)
         size = np.sqrt((shape ** 2).sum(-1).mean())
         pred = apply_transform(r, t, s, shape)                       # (H, n_s, k, 3)
         e = np.linalg.norm(pred - x, axis=-1) / np.maximum(s * size, 1e-6)[..., None]
@@ -974,7 +984,7 @@ class _Matcher:
         else:
             allt = trs
         if allt.shape[1] >= 2:
-            iu = np.triu_indices(allt.shape[1], 1)
+            iu = _triu(allt.shape[1])
             sub = np.minimum(self.s[allt[:, iu[0]], allt[:, iu[1]]], 200.0)
             # Saturating: a few mm of skin motion more or less says little; tens of mm a lot.
             total = total + o.rigid_weight * _rho((sub / o.rigid_scale_mm) ** 2).mean(axis=1) * trs.shape[1]
@@ -996,7 +1006,7 @@ class _Matcher:
             total = total + self._mirror_costs(idx_l, trs, ref, var)
         # Distance-matrix agreement with the template (bony pairs), as a quick shape proxy.
         if len(idx_l) >= 2 and scale:
-            a, b = np.triu_indices(len(idx_l), 1)
+            a, b = _triu(len(idx_l))
             dt = np.linalg.norm(sm.shape_mm[idx_l][a] - sm.shape_mm[idx_l][b], axis=-1)
             w = np.where(var[np.array(idx_l)[a]] | var[np.array(idx_l)[b]], o.variable_weight, 1.0)
             d = self.m[trs[:, a], trs[:, b]]
