@@ -434,7 +434,8 @@ class _Samples:
 
 
 def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: SubjectModel, n_markers,
-                      options: LabelOptions, samples: _Samples | None = None, last: dict | None = None):
+                      options: LabelOptions, samples: _Samples | None = None, last: dict | None = None,
+                      start=None):
     """Rounds of: predict every marker from the labeled ones, give unlabeled fragments the label they fit.
 
     A labeled fragment whose samples stray far from its prediction is
@@ -444,8 +445,10 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     predicted about as close (ambiguous).
 
     ``last``, when given, receives the last prediction made and the
-    assignment and model it was made from (``"assign"``, ``"pred"``,
-    ``"model"``), for :func:`_sample_confidence` to reuse.
+    assignment, labeled points and model it was made from (``"assign"``,
+    ``"lab"``, ``"pred"``, ``"model"``), for :func:`_sample_confidence` to
+    reuse. ``start``: the caller's ``(assign, lab)`` of these very labels
+    (``_assignment`` and ``_gather`` of them), used for the first round.
     """
     o = options
     n_frames = points.shape[0]
@@ -457,13 +460,16 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     need = np.maximum(1, np.maximum(np.minimum(3, frags.length), (0.3 * frags.length).astype(int)))
     lab_prev = pred = None
     for it in range(o.max_iter):
-        assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
-        lab_now = _gather(points, assign)
+        if it == 0 and start is not None:
+            assign, lab_now = start
+        else:
+            assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
+            lab_now = _gather(points, assign)
         # Only predictions whose partners changed since the last round are made again.
         pred = model.predict(lab_now) if pred is None else model.predict_update(lab_now, lab_prev, pred)
         lab_prev = lab_now
         if last is not None:
-            last.update(assign=assign, pred=pred, model=model)
+            last.update(assign=assign, lab=lab_now, pred=pred, model=model)
         changed = False
         lab_s = frag_label[sm.fid]
         is_lab = lab_s >= 0
@@ -680,10 +686,10 @@ def _sample_confidence(points, assign, frag_conf, frags, model: SubjectModel, op
 
     ``last``: a prediction :func:`_assign_fragments` made, used when it was made by this
     model from this very assignment (the prediction is a function of the two)."""
-    lab = _gather(points, assign)
     if last and last.get("model") is model and np.array_equal(last["assign"], assign):
-        pred = last["pred"]
+        lab, pred = last["lab"], last["pred"]
     else:
+        lab = _gather(points, assign)
         pred = model.predict(lab)
     d = np.linalg.norm(lab - pred, axis=-1)
     gate = np.clip(3.0 * np.nan_to_num(model.err_mm, nan=10.0) + 6.0, options.gate_floor_mm, options.gate_cap_mm)
@@ -769,7 +775,8 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     smp = _Samples(p, frags)
     last: dict = {}
     before = set(np.unique(frag_label[frag_label >= 0]).tolist())
-    frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp, last)
+    frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp, last,
+                                              start=(assign, lab))
     if set(np.unique(frag_label[frag_label >= 0]).tolist()) - before:
         # Markers first seen outside the calibration: refit on everything labeled, one more pass.
         assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
