@@ -584,11 +584,17 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # Both members are compared over the frames where both are seen: tracks may be fragments
     # of different spans, and a knee marker over a stance phase can be nearer the body's
     # centre than its joint centre over a swing.
+    # (Flags only get set in the loop: the pairs it can look at are among those unflagged now.)
+    pairs = strict & apart & ~flagged[None] & ~flagged[:, None]
+    pairs = np.triu(pairs, 1)
+    rows_j = np.flatnonzero(pairs.any(axis=1))
+    if rows_j.size == 0:
+        return flagged
     with np.errstate(invalid="ignore"):
         body = nanmedian(np.where(flagged[None, :, None], np.nan, q), axis=1)[:, None]
         inner = np.linalg.norm(q - body, axis=-1)                               # (f, n)
     near = np.where(np.isnan(mean), np.inf, mean)
-    for j in range(n):
+    for j in rows_j:
         if flagged[j]:
             continue
         for k in np.flatnonzero(strict[j] & apart[j] & ~flagged):
