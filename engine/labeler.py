@@ -416,10 +416,10 @@ class _Samples:
     """Every sample of every fragment, grouped by fragment (for per-fragment reductions)."""
 
     def __init__(self, points, frags: Fragments):
-        f, c = np.nonzero(frags.id_map >= 0)
-        fid = frags.id_map[f, c]
-        order = np.lexsort((f, fid))
-        self.f, self.c, self.fid = f[order], c[order], fid[order].astype(np.int64)
+        # Column-major order is fragment order, then frame order: fragments are numbered
+        # column by column, in time order within a column (see find_fragments).
+        c, f = np.nonzero(frags.id_map.T >= 0)
+        self.f, self.c, self.fid = f, c, frags.id_map[f, c].astype(np.int64)
         self.x = points[self.f, self.c]
         self.start = np.searchsorted(self.fid, np.arange(frags.n))
         self.count = np.diff(np.append(self.start, self.fid.size))
