@@ -184,6 +184,12 @@ class C3DTrial:
         """Number of points (markers, model outputs, unlabelled tracks)."""
         return int(self.raw_points.shape[1])
 
+    def release(self) -> None:
+        """Free ezc3d's copy of the file (its C++ object holds every frame: 34 ms to free
+        for 1,854 frames of 345 point columns).  Afterwards the trial can no longer be a
+        ``write_c3d`` source and ``analogs`` is empty; the arrays stay."""
+        self._c3d = None
+
     @property
     def analogs(self) -> np.ndarray:
         """Analog data of the file, ``(n_channels, n_samples)`` float64.

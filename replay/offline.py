@@ -408,7 +408,8 @@ def label_file(
         ``marker_set``, ``n_frames``, ``rate_hz``, ``markers`` (per marker:
         ``name``, ``confidence``, ``frames_labeled``, ``fraction_labeled``),
         ``n_markers_found``, ``segments``, ``timings_s`` (read, model, the
-        labeler's stages, write, total), ``fps`` (frames per second of
+        labeler's stages, write (with freeing ezc3d's copy of the input),
+        total), ``fps`` (frames per second of
         labeling), ``fps_end_to_end``, ``n_unidentified_points``, ``info``.
 
     Raises
@@ -480,6 +481,8 @@ def label_file(
         t = time.perf_counter()
         write_c3d(out_str, source=trial, labels=labels, raw_points=points, residuals=residuals,
                   descriptions=descriptions)
+        # The last use of ezc3d's copy of the input: freeing it is part of the I/O.
+        trial.release()
         timings["write"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t_start
 
