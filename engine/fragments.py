@@ -237,19 +237,21 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
     # For each fragment that ends before the trial end, its partners at the end.
     ends = np.flatnonzero(frags.stop < n_frames)
     partners: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
-    for k in ends:
-        t0 = frags.stop[k] - 1
-        lo = max(frags.start[k], t0 - hist + 1)
+    starts_l, stops_l, cols_l = frags.start.tolist(), frags.stop.tolist(), frags.column.tolist()
+    for k in ends.tolist():
+        t0 = stops_l[k] - 1
+        lo = max(starts_l[k], t0 - hist + 1)
         cols_alive = np.flatnonzero(idm[t0] >= 0)
-        cols_alive = cols_alive[cols_alive != frags.column[k]]
+        cols_alive = cols_alive[cols_alive != cols_l[k]]
         if cols_alive.size < 3:
             continue
-        seg = p[lo:t0 + 1]
-        diff = seg[:, cols_alive] - seg[:, [frags.column[k]]]
+        diff = p[lo:t0 + 1, cols_alive]
+        diff -= p[lo:t0 + 1, cols_l[k]][:, None]
         _, sd, cnt = nan_mean_std(np.sqrt(np.einsum("fci,fci->fc", diff, diff)), axis=0)
         sd = np.where(cnt >= min(3, t0 - lo + 1), sd, np.inf)
         order = np.argsort(sd)[:n_partners]
-        order = order[sd[order] <= max(partner_std_mm, np.sort(sd)[min(2, sd.size - 1)])]
+        third = min(2, sd.size - 1)
+        order = order[sd[order] <= max(partner_std_mm, np.partition(sd, third)[third])]
         if order.size < 3:
             continue
         partners[k] = (idm[t0, cols_alive[order]].astype(int), cols_alive[order], float(np.mean(sd[order])))
@@ -271,9 +273,9 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
 
     def pos_of_track(tr, t):
         for k in reversed(members[tr]):
-            if frags.start[k] <= t < frags.stop[k]:
-                return p[t, frags.column[k]]
-            if frags.stop[k] <= t:
+            if starts_l[k] <= t < stops_l[k]:
+                return p[t, cols_l[k]]
+            if stops_l[k] <= t:
                 break
         return None
 
@@ -285,10 +287,10 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
         new = by_start.get(t1, [])
         if not new or t1 == 0:
             continue
-        cands = [tr for tr, k in dormant.items() if t1 - frags.stop[k] + 1 <= max_gap and k in partners
-                 and frags.stop[k] <= t1]
+        cands = [tr for tr, k in dormant.items() if t1 - stops_l[k] + 1 <= max_gap and k in partners
+                 and stops_l[k] <= t1]
         # expire old dormant tracks
-        for tr in [tr for tr, k in dormant.items() if t1 - frags.stop[k] + 1 > max_gap]:
+        for tr in [tr for tr, k in dormant.items() if t1 - stops_l[k] + 1 > max_gap]:
             del dormant[tr]
         if not cands:
             continue
@@ -327,7 +329,7 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
             rows_ok = rows_f[fitted]
             pred[rows_ok] = apply_transform(r[fitted], t[fitted], s[fitted], last_pos[fitted][:, None])[:, 0]
             tol[rows_ok] = gate_mm + 2.0 * rms[fitted] + np.array([partners[k][2] for k in ks[fitted]])
-        newpos = np.array([p[t1, frags.column[g]] for g in new])
+        newpos = p[t1, [cols_l[g] for g in new]]
         cost = np.linalg.norm(newpos[:, None] - pred[None], axis=-1)
         cost = np.where(np.isnan(cost) | (cost > tol[None]), 1e9, cost)
         if not (cost < 1e9).any():
