@@ -463,6 +463,20 @@ def test_write_does_not_modify_source(cmu_16_07, tmp_path):
     assert read_c3d(tmp_path / "b.c3d").labels == src.labels
 
 
+def test_release_frees_ezc3d_copy_and_keeps_the_arrays(shared_file, tmp_path):
+    """After release() the trial keeps its arrays and metadata, has no analogs, and cannot be
+    a write source any more (a clear C3DError, not a crash)."""
+    t = read_c3d(shared_file("pig_BELT_C_motion.c3d"))
+    assert t.analogs.shape[0] > 0
+    raw = t.raw_points.copy()
+    t.release()
+    np.testing.assert_array_equal(t.raw_points, raw)
+    assert t.n_frames == raw.shape[0] and t.rate_hz > 0 and t.labels
+    assert t.analogs.shape == (0, 0)
+    with pytest.raises(C3DError, match="source must be a C3DTrial returned by read_c3d"):
+        write_c3d(tmp_path / "x.c3d", source=t, labels=["A"], raw_points=raw[:, :1])
+
+
 def test_write_c3d_rejects_bad_input(cmu_02_05, tmp_path):
     src = cmu_02_05
     out = tmp_path / "bad.c3d"
