@@ -122,6 +122,16 @@ class MatchOptions:
         variable one absent from the trial): one point gives the segment
         neither shape nor orientation, so a plausible second track should
         win unless it fits badly.
+    order_penalty, order_margin_mm : float
+        Two labeled markers of a leaf segment of three or more (one of them
+        absent or not yet labeled) have no shape to be judged by: added when
+        their order away from the parent's markers that the segment does not
+        share (which one is the farther, median over the sample frames) is the
+        opposite of the template's, both differences exceeding the margin (the
+        finger point taken for a wrist marker and the wrist point for the
+        finger, on a hand without its other wrist marker).  When a segment's
+        best result leaves a bony marker out, one more of its hypotheses is
+        tried with its subtree, so that its children's order can decide.
     max_candidates : int
         Candidate tracks kept per marker (best placement first).
     max_hypotheses, max_hypotheses_root : int
@@ -199,6 +209,8 @@ class MatchOptions:
     missing_penalty: float = 6.0
     missing_penalty_variable: float = 6.0
     lone_penalty: float = 3.0
+    order_penalty: float = 3.0
+    order_margin_mm: float = 15.0
     turn_penalty: float = 20.0
     max_turn_deg: float = 100.0
     absent_pass: bool = True
@@ -392,10 +404,11 @@ class _Matcher:
         x = np.moveaxis(self.x[:, trs], 0, 1)              # (H, n_s, k, 3)
         return fit_transform(np.broadcast_to(shape, x.shape), x, scale=True, weights=weights, compute_rms=False), x
 
-    def _shape_costs(self, sm, idx, trs, weights, scale, parent_c):
+    def _shape_costs(self, sm, idx, trs, weights, scale, parent_c, order_ref=None):
         """Shape and side costs for H hypotheses with the same template subset idx.
 
-        trs : (H, k) int. Returns shape (H,), side (H,), fits.
+        trs : (H, k) int; order_ref : see _order_reference. Returns shape (H,), side (H,)
+        (for two markers: the order cost), fits.
         """
         o = self.o
         shape = sm.shape_mm[idx]
@@ -407,7 +420,7 @@ class _Matcher:
             d_t = np.linalg.norm(shape[0] - shape[1])
             sc = scale if scale else 1.0
             cost = weights.min() * np.abs(np.log(np.maximum(d_obs, 1e-6) / max(sc * d_t, 1e-6))) * 0.25
-            return cost / self.shape_weight, np.zeros(h), None
+            return cost / self.shape_weight, self._order_costs(sm, idx, trs, sc, order_ref), None
         (r, t, s, _), x = self._fit_batch(shape, trs, weights)
         size = np.sqrt((shape ** 2).sum(-1).mean())
         pred = apply_transform(r, t, s, shape)                       # (H, n_s, k, 3)
@@ -433,6 +446,48 @@ class _Matcher:
                     v = np.nanmean(_rho(z2), axis=1)                 # (H, k)
                 side = np.nansum(np.where(ok, v, 0.0) * weights, axis=1)
         return shape_cost, side, (r, t, s)
+
+    def _order_reference(self, seg_name, marker_track):
+        """The parent's labeled markers that a leaf segment does not share, as the reference
+        of _order_costs: (template centroid (3,) in the body frame, observed centroid per
+        sample frame (f, 3)), or None (not a leaf, nothing labeled).  Markers it shares are
+        left out: a wrong labeling of them would move the reference along with it.  (On
+        segments with children it shifted whole legs on a CMU walk without LKNE, and an arm
+        beside the head on a synthetic range of motion.)"""
+        seg = self.ms.segment(seg_name)
+        if seg.parent is None or not self.o.order_penalty or self.ms.children(seg_name):
+            return None
+        own = set(self.ms.segment_indices(seg_name))
+        ref = [k for k in self.ms.segment_indices(seg.parent)
+               if k not in own and marker_track[k] >= 0 and not np.isnan(self.t.body_mean_mm[k, 0])]
+        if not ref:
+            return None
+        with np.errstate(invalid="ignore"):
+            c_obs = np.nanmean(self.x[:, marker_track[ref]], axis=1)
+        return self.t.body_mean_mm[ref].mean(axis=0), c_obs
+
+    def _order_costs(self, sm, idx, trs, scale, order_ref):
+        """order_penalty for H two-marker hypotheses of a segment of three or more markers
+        whose order away from the parent's reference markers contradicts the template's (see
+        MatchOptions.order_penalty)."""
+        o = self.o
+        h = trs.shape[0]
+        out = np.zeros(h)
+        if order_ref is None or int((~np.isnan(sm.shape_mm[:, 0])).sum()) < 3:
+            return out
+        c_t, c_obs = order_ref
+        g = np.array(self.ms.segment_indices(sm.name))[list(idx)]
+        bm = self.t.body_mean_mm
+        if np.isnan(bm[g, 0]).any():
+            return out
+        d_t = (np.linalg.norm(bm[g[0]] - c_t) - np.linalg.norm(bm[g[1]] - c_t)) * scale
+        if abs(d_t) <= o.order_margin_mm:
+            return out
+        d = np.linalg.norm(self.x[:, trs] - c_obs[:, None, None, :], axis=-1)   # (f, H, 2)
+        with np.errstate(invalid="ignore"):
+            d_obs = nanmedian(d[..., 0] - d[..., 1], axis=0)                    # (H,)
+        conflict = np.isfinite(d_obs) & (np.abs(d_obs) > o.order_margin_mm) & (np.sign(d_obs) != np.sign(d_t))
+        return np.where(conflict, o.order_penalty, 0.0)
 
     def _body_costs(self, fits):
         """Whole-body chamfer for H root hypotheses placed by their per-frame fits."""
@@ -896,8 +951,9 @@ class _Matcher:
         if not hyps:
             return fail
         parent_c = None if root else self.parent_centre(seg_name, marker_track, scale)
+        order_ref = None if root else self._order_reference(seg_name, marker_track)
         anchor_tracks = [j for _, j in anchors]
-        scored = self._score_hyps(sm, var, hyps, place, anchor_tracks, scale, parent_c, root)
+        scored = self._score_hyps(sm, var, hyps, place, anchor_tracks, scale, parent_c, root, order_ref)
         if o.use_kdtree:
             keys = {tuple(sorted(h.items())) for _, _, h, _ in scored}
             extra, sets = [], []
@@ -917,7 +973,8 @@ class _Matcher:
                             keys.add(k)
                             extra.append(hk)
             if extra:
-                scored += self._score_hyps(sm, var, extra, place, anchor_tracks, scale, parent_c, root)
+                scored += self._score_hyps(sm, var, extra, place, anchor_tracks, scale, parent_c, root,
+                                           order_ref)
                 scored.sort(key=lambda z: z[0])
         results, seen = [], []
         for total, shp, h, body in scored:
@@ -1051,7 +1108,7 @@ class _Matcher:
             ang = np.degrees(np.arccos(np.clip(nanmedian(cos, axis=1), -1.0, 1.0)))
         return np.where(ang > self.o.max_turn_deg, self.o.turn_penalty, 0.0)
 
-    def _score_hyps(self, sm, var, hyps, place, anchor_tracks, scale, parent_c, root):
+    def _score_hyps(self, sm, var, hyps, place, anchor_tracks, scale, parent_c, root, order_ref=None):
         """Score hypotheses (batched per template subset). Returns sorted (total, shape, h, body)
         (body: the whole-body fit's cost of a root hypothesis, else NaN).
 
@@ -1105,7 +1162,7 @@ class _Matcher:
             idx_l = list(idx)
             trs = np.array([[it[4][i] for i in idx_l] for it in items], dtype=int)
             w = np.where(var[idx_l], o.variable_weight, 1.0)
-            shape_c, side_c, fits = self._shape_costs(sm, idx_l, trs, w, scale, parent_c)
+            shape_c, side_c, fits = self._shape_costs(sm, idx_l, trs, w, scale, parent_c, order_ref)
             if self._turn is not None and fits is not None:
                 shape_c = shape_c + self._turn_costs(fits[0])
             # The similarity fit has its own scale (two bony markers always fit exactly);
@@ -1340,6 +1397,14 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
     if results:
         s0 = results[0].score
         every = results
+        kids = ms.children(seg_name)
+        if (depth > 0 and kids and mt.o.order_penalty and not any(ms.children(c.name) for c in kids)
+                and _bony_left_out(mt, template, _with_tracks(mk, results[0]), [seg_name])):
+            # A bony marker left out of a segment whose children are leaves: which neighbour
+            # took its place, and which of its own neighbours is then without a label, shows
+            # in the children's order (a finger point taken for the wrist marker of a forearm
+            # without its other wrist marker; see MatchOptions.order_penalty).
+            branch += 1
         results = [r for k, r in enumerate(results[:max(branch, mt.o.branch_max)])
                    if (k < branch and r.score <= s0 + mt.o.branch_gap) or r.score <= s0 + mt.o.branch_close]
         if mt.absent_pass and depth > 0:
@@ -1766,6 +1831,14 @@ def _shared_repair(mt, template, state, segs):
     finally:
         mt.absent_pass = saved
     return (tm, tc, mk, scale), _in_order(ms, by_name)
+
+
+def _with_tracks(mk, res):
+    """marker -> track with a segment result's labels added."""
+    out = np.array(mk, copy=True)
+    for m, j in res.tracks.items():
+        out[m] = j
+    return out
 
 
 def _bony_left_out(mt, template, mk, seg_names=None) -> bool:

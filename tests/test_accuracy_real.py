@@ -126,6 +126,8 @@ ABSENT_CASES = [
     ("cmu_07_12.c3d", "RANK"),           # 97.5 % / 2.5 % before: the same
     ("cmu_06_01_probable.c3d", "RANK"),  # 98.9 % / 1.1 %: the heel, back after a gap, taken for it
     ("cmu_16_07.c3d", "LKNE"),
+    ("cmu_07_01.c3d", "RWRA"),           # 95.0 % / 5.0 % before: RWRB and RFIN swapped
+    ("cmu_07_12.c3d", "RWRA"),           # 95.0 % / 5.0 % before: the same
 ]
 
 
@@ -157,7 +159,11 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     ankle is charged to the shank and to the foot in the search): the ankle's track now moves to
     the heel, the ankle absent and charged once, when that makes shank and foot cheaper. And a
     late piece of the heel (seen again after a gap, after the calibration window) no longer
-    takes the absent ankle's label: it keeps the heel's own distances to the foot markers."""
+    takes the absent ankle's label: it keeps the heel's own distances to the foot markers.
+    Without RWRA, the forearm took the finger point for RWRB and the hand, left with the wrist
+    point, called it RFIN: a hand with two of its markers now pays when their order away from
+    the forearm's own markers is the template's reversed, and a forearm leaving a bony marker
+    out tries one more hypothesis with its hand."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg
