@@ -129,9 +129,10 @@ class MatchOptions:
         share (which one is the farther, median over the sample frames) is the
         opposite of the template's, both differences exceeding the margin (the
         finger point taken for a wrist marker and the wrist point for the
-        finger, on a hand without its other wrist marker).  When a segment's
-        best result leaves a bony marker out, one more of its hypotheses is
-        tried with its subtree, so that its children's order can decide.
+        finger, on a hand without its other wrist marker).  When the best
+        result of a segment whose children are all leaves leaves a bony marker
+        out, one more of its hypotheses is tried with its subtree, so that the
+        children's order can decide.
     max_candidates : int
         Candidate tracks kept per marker (best placement first).
     max_hypotheses, max_hypotheses_root : int
