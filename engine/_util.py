@@ -6,6 +6,17 @@ import functools
 import warnings
 
 
+def missing_points(points_mm):
+    """(...) bool: points with a NaN coordinate, of an array of shape (..., 3).
+
+    Coordinate by coordinate: ``np.isnan(p).any(axis=-1)`` reduces over a length-3 axis,
+    about 5x slower on a fragmented trial's (frames, columns, 3) points."""
+    import numpy as np
+
+    p = np.asarray(points_mm)
+    return np.isnan(p[..., 0]) | np.isnan(p[..., 1]) | np.isnan(p[..., 2])
+
+
 def quiet_nan(func):
     """Silence numpy's RuntimeWarnings about all-NaN slices and empty means inside *func*.
 

@@ -474,7 +474,7 @@ class _Matcher:
         o = self.o
         h = trs.shape[0]
         out = np.zeros(h)
-        if order_ref is None or int((~np.isnan(sm.shape_mm[:, 0])).sum()) < 3:
+        if order_ref is None or int(sm.present.sum()) < 3:
             return out
         c_t, c_obs = order_ref
         g = np.array(self.ms.segment_indices(sm.name))[list(idx)]

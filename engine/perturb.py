@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._util import missing_points
+
 __all__ = [
     "Perturbed",
     "add_ghosts",
@@ -109,7 +111,7 @@ def _frames(seconds, rate_hz):
 
 def _valid(points):
     """(n_frames, n_columns) bool: sample present (no NaN coordinate)."""
-    return ~np.isnan(points).any(axis=2)
+    return ~missing_points(points)
 
 
 def _runs(mask):

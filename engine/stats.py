@@ -15,6 +15,8 @@ import heapq
 import numpy as np
 from scipy.spatial.distance import pdist
 
+from ._util import missing_points
+
 __all__ = ["DistanceStats", "distance_std", "pairwise_distances"]
 
 
@@ -85,7 +87,7 @@ class DistanceStats:
             raise ValueError(f"points_mm: expected shape (n_frames, {self.n_tracks}, 3) or "
                              f"({self.n_tracks}, 3), got {np.shape(points_mm)}")
         n = self.n_tracks
-        seen = ~(np.isnan(p[..., 0]) | np.isnan(p[..., 1]) | np.isnan(p[..., 2]))   # (f, n)
+        seen = ~missing_points(p)                                          # (f, n)
         n_seen = seen.sum(axis=1)
         if p.shape[0] and (n > 64 or float(np.mean(n_seen)) < 0.3 * n):
             # Many tracks, or sparse frames (a trial cut into fragments: hundreds of columns,

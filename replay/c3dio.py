@@ -45,6 +45,8 @@ import ezc3d
 import numpy as np
 from ezc3d import ezc3d as _swig
 
+from kdlabel.engine._util import missing_points
+
 __all__ = [
     "C3DError",
     "C3DReadError",
@@ -902,7 +904,7 @@ def _check_points(
             f"{path}: {name} contains infinite values (expected finite "
             f"coordinates or NaN for missing)"
         )
-    missing = np.isnan(raw[..., 0]) | np.isnan(raw[..., 1]) | np.isnan(raw[..., 2])
+    missing = missing_points(raw)
     if residuals is None:
         res = np.zeros((n_frames, n_labels))
     else:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from kdlabel.engine._util import missing_points
 from kdlabel.engine.markersets import MarkerSet
 
 __all__ = [
@@ -207,8 +208,8 @@ def compare_labels(
         )
     if not (np.isfinite(tolerance_mm) and tolerance_mm >= 0):
         raise EvaluationError(f"tolerance_mm: expected a finite value >= 0, got {tolerance_mm!r}")
-    has_out = ~np.isnan(out).any(axis=2)
-    has_truth = ~np.isnan(truth).any(axis=2)
+    has_out = ~missing_points(out)
+    has_truth = ~missing_points(truth)
     both = has_out & has_truth
     dist = np.full(has_out.shape, np.inf)
     dist[both] = np.linalg.norm(out[both] - truth[both], axis=1)

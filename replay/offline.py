@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kdlabel.engine._util import missing_points
 from kdlabel.engine.fragments import computed_tracks
 from kdlabel.engine.labeler import METHODS, LabelingError, LabelOptions, LabelResult, label_trial
 from kdlabel.engine.builtin import builtin_template
@@ -351,8 +352,7 @@ def labeled_output(
     marker_res[f, k] = res[f, c]
     used = np.zeros((n_frames, n_cols), dtype=bool)
     used[f, c] = True
-    # Per coordinate: np.isnan(raw).any(axis=2) reduces over a tiny last axis, 5x slower.
-    present = ~(np.isnan(raw[..., 0]) | np.isnan(raw[..., 1]) | np.isnan(raw[..., 2]))
+    present = ~missing_points(raw)
     unused = present & ~used
     if usable is not None:
         unused &= np.asarray(usable, dtype=bool)[None, :]

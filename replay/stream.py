@@ -65,6 +65,7 @@ from ._argtypes import fraction, int_at_least, non_negative, positive
 from ._signals import stop_on_signals
 from kdlabel.daemon.protocol import FRAMES_TOPIC, DTYPES, ProtocolError, encode_frame
 from kdlabel.engine import perturb
+from kdlabel.engine._util import missing_points
 from kdlabel.engine.synthetic import (
     SYNTHETIC_MARKER_SETS,
     SYNTHETIC_MOTIONS,
@@ -376,7 +377,7 @@ class FrameSource:
         self.columns_mm = columns.points_mm
         self.columns_mm.setflags(write=False)
         self.column_truth = columns.truth
-        self.visible = ~np.isnan(self.columns_mm).any(axis=2)
+        self.visible = ~missing_points(self.columns_mm)
         self.column_ids = (
             _run_ids(self.visible, np.random.default_rng([self.seed, 3]))
             if self.with_ids else None
