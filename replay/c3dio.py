@@ -37,7 +37,6 @@ import math
 import os
 import re
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,6 +45,8 @@ import numpy as np
 from ezc3d import ezc3d as _swig
 
 from kdlabel.engine._util import missing_points
+
+from ._atomic import open_temp_beside
 
 __all__ = [
     "C3DError",
@@ -988,9 +989,7 @@ def _import_and_write(
     folder = _check_out_folder(path)
     # Write next to the target, then rename: ezc3d may fail without raising,
     # and a failed write must not leave a half file or an old one in place.
-    fd, tmp = tempfile.mkstemp(
-        prefix=f".{os.path.basename(path)}.", suffix=".tmp", dir=folder
-    )
+    fd, tmp = open_temp_beside(path, folder)
     os.close(fd)
     try:
         new.write(

@@ -18,7 +18,6 @@ import json
 import logging
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +32,8 @@ from kdlabel.engine.markersets import (
     marker_set_from_toml,
 )
 from kdlabel.engine.template import Template, TemplateError
+
+from ._atomic import open_temp_beside
 
 __all__ = [
     "ModelError",
@@ -182,8 +183,7 @@ def write_json_atomic(path: str | os.PathLike, data: Any, *, what: str = "JSON")
         raise ModelError(f"{path_str}: cannot encode the {what} file ({_one_line(exc)})") from exc
     tmp = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(path_str)}.", suffix=".tmp",
-                                   dir=folder)
+        fd, tmp = open_temp_beside(path_str, folder)
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             fh.write(text)
             fh.write("\n")

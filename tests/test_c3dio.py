@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 import subprocess
 import sys
 import textwrap
@@ -524,6 +526,21 @@ def test_write_new_c3d_round_trip(tmp_path):
     # Default first frame is 0 (ezc3d's 0-based convention).
     write_new_c3d(out, labels=labels, points_mm=pts, rate_hz=100.0)
     assert read_c3d(out).first_frame == 0
+
+
+def test_written_files_get_the_usual_mode_and_no_temporary_is_left(tmp_path):
+    # Written beside the target and renamed: the file gets 0666 less the
+    # umask, like open(path, "w"), not mkstemp's 0600.
+    pts = np.zeros((3, 1, 3))
+    for mask in (0o022, 0o077):
+        old = os.umask(mask)
+        try:
+            out = tmp_path / f"m{mask:o}.c3d"
+            write_new_c3d(out, labels=["A"], points_mm=pts, rate_hz=100.0)
+        finally:
+            os.umask(old)
+        assert stat.S_IMODE(out.stat().st_mode) == 0o666 & ~mask
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m22.c3d", "m77.c3d"]
 
 
 def test_write_new_c3d_many_labels_and_metres(tmp_path):

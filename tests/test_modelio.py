@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -99,6 +101,16 @@ def test_write_json_atomic_converts_numpy_and_nan(tmp_path):
                              "d": float("inf"), "e": (1, 2)})
     assert json.loads(path.read_text()) == {"a": 3, "b": 0.5, "c": [1.0, None], "d": None,
                                             "e": [1, 2]}
+
+
+def test_written_model_gets_the_usual_mode(tmp_path):
+    old = os.umask(0o027)
+    try:
+        save_model(load_model("cmu41"), tmp_path / "m.json")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "m.json").stat().st_mode) == 0o640
+    assert [p.name for p in tmp_path.iterdir()] == ["m.json"]
 
 
 # --------------------------------------------------------------------------
