@@ -323,8 +323,11 @@ def evaluate_files(
         )
     if (out.first_frame, out.n_frames) != (truth.first_frame, truth.n_frames):
         logger.warning(
-            "%s and %s cover different frames; comparing the %d frames in common",
-            out_str, truth_str, stop - start,
+            "%s and %s cover different frames (%d-%d vs %d-%d); comparing the %d frames in "
+            "common (a recording of kdlabel listen keeps the file's frame numbers when the "
+            "file is replayed with --c3d-frames)",
+            out_str, truth_str, out.first_frame, out.first_frame + out.n_frames - 1,
+            truth.first_frame, truth.first_frame + truth.n_frames - 1, stop - start,
         )
     o_rows = slice(start - out.first_frame, stop - out.first_frame)
     t_rows = slice(start - truth.first_frame, stop - truth.first_frame)

@@ -546,7 +546,11 @@ def record_labels(
         When the frame numbers strictly increase, place rows by frame number
         and fill the numbers that never arrived (frames the daemon dropped)
         with NaN rows, so that the file's time axis stays uniform (only up
-        to 10 times as many rows as received; else arrival order).
+        to 10 times as many rows as received; else arrival order). When
+        frame numbers repeat (a file replayed in a loop with
+        ``--c3d-frames``), only the last message of each number is kept
+        and rows follow the frame numbers, so that the recording lines up
+        with the file.
     prefix_subject : bool or None, default=None
         Prefix the labels with ``"<subject>:"``; None does so only when
         several subjects are recorded.
@@ -596,6 +600,24 @@ def record_labels(
     n_rows = len(row_frames)
     frames_in = np.asarray(row_frames, dtype=np.int64)
     times_in = np.asarray(row_times, dtype=np.int64)
+    if fill_gaps and n_rows > 1 and not (np.diff(frames_in) > 0).all():
+        # Frame numbers that come again (a file replayed in a loop with its own
+        # frame numbers): keep each number's last arrival, in frame order.
+        order = np.argsort(frames_in, kind="stable")
+        last = np.ones(n_rows, dtype=bool)
+        last[:-1] = frames_in[order[1:]] != frames_in[order[:-1]]
+        keep = order[last]
+        if keep.size < n_rows:
+            logger.info("frame numbers repeat (%d messages for %d frame numbers); recording "
+                        "the last message of each", n_rows, keep.size)
+            new_row = np.full(n_rows, -1, dtype=np.intp)
+            new_row[keep] = np.arange(keep.size)
+            for name, (markers, entries) in per_subject.items():
+                kept = [(int(new_row[r]), m) for r, m in entries if new_row[r] >= 0]
+                skipped += len(entries) - len(kept)
+                per_subject[name] = (markers, kept)
+            frames_in, times_in = frames_in[keep], times_in[keep]
+            n_rows = keep.size
     placement = np.arange(n_rows)
     n_out = n_rows
     by_frame = False

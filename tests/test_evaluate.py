@@ -109,7 +109,7 @@ def _pts(n_frames: int, n_points: int, seed: int = 0) -> np.ndarray:
     return rng.uniform(-800.0, 800.0, (n_frames, n_points, 3)) + [0.0, 0.0, 1000.0]
 
 
-def test_evaluate_files_prefixes_units_extras_and_frame_offset(tmp_path):
+def test_evaluate_files_prefixes_units_extras_and_frame_offset(tmp_path, caplog):
     ms = builtin_marker_set("cmu41")
     names = ["LFWT", "RFWT", "LBWT", "RBWT", "C7"]
     truth_pts = _pts(20, 5)
@@ -127,7 +127,10 @@ def test_evaluate_files_prefixes_units_extras_and_frame_offset(tmp_path):
                   points_mm=np.concatenate([out_pts, extra], axis=1), rate_hz=100.0,
                   first_frame=15)
 
-    r = evaluate_files(out_path, truth_path=truth_path, marker_set=ms)
+    with caplog.at_level("WARNING", logger="kdlabel.replay.evaluate"):
+        r = evaluate_files(out_path, truth_path=truth_path, marker_set=ms)
+    assert "cover different frames (15-29 vs 10-29); comparing the 15 frames" in caplog.text
+    assert "--c3d-frames" in caplog.text
     assert r.markers == ("C7", "LFWT", "RFWT", "LBWT", "RBWT")  # marker-set order
     assert r.n_frames == 15
     np.testing.assert_array_equal(r.n_truth, [15] * 5)

@@ -242,12 +242,26 @@ def test_record_places_rows_by_frame_and_writes_a_c3d_that_reads_back(tmp_path):
 def test_record_offsets_first_frame_and_uses_arrival_order_when_frames_jump():
     rec = record_labels([labels_msg(k) for k in range(100, 110)])
     assert rec.first_frame == 100 and rec.n_frames == 10
-    # looping replay with C3D frame numbers: numbers repeat, rows stay in arrival order
-    msgs = [labels_msg(k % 4, t_capture_ns=T0_NS + k * PERIOD_NS) for k in range(10)]
+    # frame numbers far apart: arrival order from 0
+    rec = record_labels([labels_msg(k * 100) for k in range(5)])
+    assert rec.n_frames == 5 and rec.first_frame == 0 and rec.frames.tolist()[1] == 100
+
+
+def test_record_of_a_looped_file_keeps_the_last_pass_of_each_frame_number():
+    # replay --loop --c3d-frames of frames 7..10: numbers repeat; the recording lines up
+    # with the file (rows by frame number, first frame 7), each from its latest message
+    msgs = [labels_msg(7 + k % 4, t_capture_ns=T0_NS + k * PERIOD_NS,
+                       missing=(k % 4,) if k < 4 else (), state="calibrating" if k < 4
+                       else "labeling") for k in range(10)]
     rec = record_labels(msgs)
-    assert rec.n_frames == 10 and rec.first_frame == 0
-    assert rec.frames.tolist() == [k % 4 for k in range(10)]
+    assert rec.n_frames == 4 and rec.first_frame == 7 and rec.frames.tolist() == [7, 8, 9, 10]
+    assert rec.skipped == 6
     assert rec.rate_hz == pytest.approx(100.0)
+    assert set(rec.states) == {"labeling"} and np.isfinite(rec.positions_mm).all()
+    np.testing.assert_array_equal(rec.positions_mm[2], positions(9))
+    # the first pass alone (one message per number) is recorded as it is
+    first = record_labels(msgs[:4])
+    assert first.n_frames == 4 and first.skipped == 0 and np.isnan(first.positions_mm[0, 0]).all()
 
 
 def test_record_several_subjects_prefixes_labels_and_aligns_rows():
