@@ -2670,5 +2670,10 @@ class LiveLabeler:
         self._res_base[:] = np.nan
         self._need_reid = False
         self._reid_since = -1
+        # Every marker was lost: the recent tracks from before are of no help to the
+        # relabeling of what this one left out (it would label those old tracks instead).
+        self._recent.drop_oldest(len(self._recent))
+        self._next_relabel = 0
+        self._relabel_backoff = 1
         logger.info("live labeler: re-identified %d markers at frame %d", lab.size, frame)
         return True

@@ -690,3 +690,27 @@ def test_carried_prediction_refuses_partners_that_did_not_move_rigidly(template,
     moved = now.copy()
     moved[j] = now[other]
     assert np.isnan(pred.predict_moved(moved, mk, before, at, cd, w)).all()
+
+
+def test_whole_body_jump_every_marker_back_within_a_quarter_second(template, trial, saved):
+    # The subject vanishes and reappears elsewhere in another pose (range of motion, then
+    # walking, as the demo's looped stream does): every track breaks at once. Those
+    # markers the single-frame re-identification leaves out are found by relabeling the
+    # recent tracks, which must not be the tracks from before the jump (that relabeling
+    # labels the old tracks, agrees with nothing in use, and backs off for 0.8 s).
+    lab = LiveLabeler.from_state_dict(template, saved, background=False)
+    walk = generate_trial(motion="walk", duration_s=2.0, rate_hz=RATE, seed=SEED, noise_mm=0.5,
+                          soft_tissue_mm=1.0)
+    before = trial.points_mm[int(14 * RATE): int(17 * RATE)]
+    points = np.concatenate([before, walk.points_mm])
+    run = stream(lab, points, np.arange(M), rng=np.random.default_rng(11), frame0=int(14 * RATE))
+    jump = before.shape[0]
+    assert (run.got[jump - 1] == np.arange(M)).all()
+    back = (run.got[jump:] == np.arange(M)).all(axis=1)
+    assert back.any()
+    first = int(np.argmax(back))
+    assert first <= 0.25 * RATE, f"whole body back {first} frames after the jump"
+    assert back[first:].all()
+    got = run.got[jump:]
+    false = (got != -2) & (got != np.arange(M))
+    assert not false.any(), f"{false.sum()} false labels after the jump"
