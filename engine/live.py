@@ -168,6 +168,11 @@ class LiveOptions:
         a labeled marker keeps its point) only when it is the only point
         anywhere near the prediction: the nearest other point is at least
         twice as far, and at least a gate farther.
+    wide_partner_tol, wide_partner_floor_mm : float
+        ... and only when it keeps the marker's distance to its steadiest
+        seen partner within ``wide_partner_tol`` times that distance's
+        calibrated spread (2 std), or ``wide_partner_floor_mm``, whichever
+        is larger (a ghost beside a poorly predicted marker does not).
     jump_mm : float
         With source ids: a labeled point whose position jumps by more than
         this from its constant-velocity prediction between two frames is
@@ -270,6 +275,8 @@ class LiveOptions:
     gate_cap_mm: float = 30.0
     wide_factor: float = 3.0
     wide_cap_mm: float = 80.0
+    wide_partner_tol: float = 2.0
+    wide_partner_floor_mm: float = 5.0
     jump_mm: float = 50.0
     continuity_gate_mm: float = 30.0
     match_every_frames: int = 10
@@ -2531,7 +2538,12 @@ class LiveLabeler:
                 del self._blacklist[key]
         r, c = _assign(cost, gate)
         if r.size < mk.size:
+            n_near = r.size
             r, c = self._wide_matches(cost, gate, np.minimum(o.wide_factor * gate, o.wide_cap_mm), r, c)
+            if r.size > n_near:
+                keep = self._steady(mk[r[n_near:]], p[rows[unl[c[n_near:]]]], pos_ext)
+                r = np.concatenate([r[:n_near], r[n_near:][keep]])
+                c = np.concatenate([c[:n_near], c[n_near:][keep]])
         if r.size == 0:
             return self._no_int, self._no_float
         ks = mk[r]
@@ -2574,6 +2586,25 @@ class LiveLabeler:
             moved[redo] = pred.predict(pos_ext, markers[have][redo])
         out[have] = moved
         return out
+
+    def _steady(self, markers: np.ndarray, points: np.ndarray, pos_ext: np.ndarray) -> np.ndarray:
+        """(n,) bool: each candidate point keeps its marker's distance to the marker's steadiest
+        seen partner within ``wide_partner_tol`` times that distance's spread (2 std), and at
+        least ``wide_partner_floor_mm``; True where no steady partner is seen.  A point taken
+        beyond the gate is far from the prediction: a ghost wandering there (by a marker
+        that is poorly predicted, such as an upper-arm marker) breaks that distance by
+        tens of mm, the marker itself keeps it."""
+        o = self.options
+        pred = self._pred
+        cp = pred.c_partners[markers]                                   # (n, c)
+        seen = ~np.isnan(pos_ext[cp, 0]) & ~np.isnan(pred.c_mean[markers])
+        first = np.argmax(seen, axis=1)
+        has = seen[np.arange(markers.size), first]
+        j = cp[np.arange(markers.size), first]
+        d = np.linalg.norm(points - pos_ext[j], axis=1)
+        mean = pred.c_mean[markers, first]
+        tol = np.maximum(o.wide_partner_tol * pred.c_tol[markers, first], o.wide_partner_floor_mm)
+        return ~has | (np.abs(d - mean) <= tol)
 
     @staticmethod
     def _wide_matches(cost, gate, wide, r, c):

@@ -714,3 +714,26 @@ def test_whole_body_jump_every_marker_back_within_a_quarter_second(template, tri
     got = run.got[jump:]
     false = (got != -2) & (got != np.arange(M))
     assert not false.any(), f"{false.sum()} false labels after the jump"
+
+
+def test_ghost_beside_an_occluded_poorly_predicted_marker_takes_no_label(template, trial, saved):
+    # LUPA (an upper-arm marker: one rigid partner, LELB) is predicted tens of mm off, so a
+    # point beyond its gate is taken when it is the only one near (the wide gate). A ghost
+    # 45-60 mm from it while it is hidden must not be: it breaks LUPA's steady distance to
+    # LELB by tens of mm. The marker itself, back after the occlusion, gets its label.
+    k = template.marker_set.index("LUPA")
+    elb = template.marker_set.index("LELB")
+    rest = trial.points_mm[int(14 * RATE): int(17 * RATE)]
+    n = rest.shape[0]
+    points = np.concatenate([rest, np.full((n, 1, 3), np.nan)], axis=1)
+    hidden = slice(120, 160)
+    away = rest[hidden, k] - rest[hidden, elb]
+    away /= np.linalg.norm(away, axis=1, keepdims=True)          # along the upper arm
+    points[hidden, M] = rest[hidden, k] + np.linspace(45.0, 60.0, 40)[:, None] * away
+    points[hidden, k] = np.nan
+    truth = np.append(np.arange(M), -1)
+    lab = LiveLabeler.from_state_dict(template, saved, background=False)
+    run = stream(lab, points, truth, rng=np.random.default_rng(5), frame0=int(14 * RATE))
+    assert (run.got[:120, k] == k).mean() > 0.9
+    assert not (run.got[:, k] == -1).any(), f"the ghost took LUPA in {(run.got[:, k] == -1).sum()} frames"
+    assert (run.got[170:, k] == k).all()
