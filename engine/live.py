@@ -170,9 +170,11 @@ class LiveOptions:
         twice as far, and at least a gate farther.
     wide_partner_tol, wide_partner_floor_mm : float
         ... and only when it keeps the marker's distance to its steadiest
-        seen partner within ``wide_partner_tol`` times that distance's
-        calibrated spread (2 std), or ``wide_partner_floor_mm``, whichever
-        is larger (a ghost beside a poorly predicted marker does not).
+        seen partner (a segment mate when one is seen) within
+        ``wide_partner_tol`` times that distance's calibrated spread (2
+        std), or ``wide_partner_floor_mm``, whichever is larger (a ghost
+        beside a poorly predicted marker does not; a window that hardly
+        moved a hand understates its spread, hence the floor).
     jump_mm : float
         With source ids: a labeled point whose position jumps by more than
         this from its constant-velocity prediction between two frames is
@@ -276,7 +278,7 @@ class LiveOptions:
     wide_factor: float = 3.0
     wide_cap_mm: float = 80.0
     wide_partner_tol: float = 2.0
-    wide_partner_floor_mm: float = 5.0
+    wide_partner_floor_mm: float = 10.0
     jump_mm: float = 50.0
     continuity_gate_mm: float = 30.0
     match_every_frames: int = 10
@@ -1990,6 +1992,15 @@ class LiveLabeler:
         self._abs_thr = self._thr + 2.0 * self.drift_threshold_mm
         self._conf_k = 2.0 / self._thr
         self._reid = _Reidentifier(pred, self._gate)
+        # _steady's partner of each marker, per partner slot: the rank of its distance spread,
+        # segment mates (no joint in between) before all others.
+        ms = self.template.marker_set
+        mates = np.zeros((self._m + 1, self._m + 1), dtype=bool)
+        for seg in ms.segments:
+            idx = ms.segment_indices(seg.name)
+            mates[np.ix_(idx, idx)] = True
+        mate = mates[np.arange(self._m)[:, None], pred.partners] & pred.real
+        self._steady_rank = np.where(pred.real, pred.std_mm + np.where(mate, 0.0, 1e6), np.inf)
         self._res_base = np.full(self._m, np.nan)
         self._bad_count = np.zeros(self._m, dtype=np.int64)
 
@@ -2588,22 +2599,25 @@ class LiveLabeler:
         return out
 
     def _steady(self, markers: np.ndarray, points: np.ndarray, pos_ext: np.ndarray) -> np.ndarray:
-        """(n,) bool: each candidate point keeps its marker's distance to the marker's steadiest
-        seen partner within ``wide_partner_tol`` times that distance's spread (2 std), and at
-        least ``wide_partner_floor_mm``; True where no steady partner is seen.  A point taken
-        beyond the gate is far from the prediction: a ghost wandering there (by a marker
-        that is poorly predicted, such as an upper-arm marker) breaks that distance by
-        tens of mm, the marker itself keeps it."""
+        """(n,) bool: each candidate point keeps its marker's distance to one steady seen
+        partner (a segment mate if one is seen, else any partner; the steadiest) within
+        ``wide_partner_tol`` times that distance's spread (2 std), and at least
+        ``wide_partner_floor_mm``; True where no partner is seen.  A point taken beyond the
+        gate is far from the prediction: a ghost wandering there (by a marker that is poorly
+        predicted, such as an upper-arm marker) breaks that distance by tens of mm, the
+        marker itself keeps it.  (A partner across a joint can look steady over a
+        calibration window that did not bend it: a hand marker against the elbow.)"""
         o = self.options
         pred = self._pred
-        cp = pred.c_partners[markers]                                   # (n, c)
-        seen = ~np.isnan(pos_ext[cp, 0]) & ~np.isnan(pred.c_mean[markers])
-        first = np.argmax(seen, axis=1)
-        has = seen[np.arange(markers.size), first]
-        j = cp[np.arange(markers.size), first]
+        pk = pred.partners[markers]                                     # (n, K)
+        rank = np.where(np.isnan(pos_ext[pk, 0]), np.inf, self._steady_rank[markers])
+        best = np.argmin(rank, axis=1)
+        at = np.arange(markers.size)
+        has = np.isfinite(rank[at, best])
+        j = pk[at, best]
         d = np.linalg.norm(points - pos_ext[j], axis=1)
-        mean = pred.c_mean[markers, first]
-        tol = np.maximum(o.wide_partner_tol * pred.c_tol[markers, first], o.wide_partner_floor_mm)
+        mean = pred.mean_mm[markers, best]
+        tol = np.maximum(o.wide_partner_tol * 2.0 * pred.std_mm[markers, best], o.wide_partner_floor_mm)
         return ~has | (np.abs(d - mean) <= tol)
 
     @staticmethod
