@@ -66,6 +66,7 @@ from ._signals import stop_on_signals
 from kdlabel.daemon.protocol import FRAMES_TOPIC, DTYPES, ProtocolError, encode_frame
 from kdlabel.engine import perturb
 from kdlabel.engine._util import missing_points
+from kdlabel.engine.fragments import computed_tracks
 from kdlabel.engine.synthetic import (
     SYNTHETIC_MARKER_SETS,
     SYNTHETIC_MOTIONS,
@@ -294,6 +295,9 @@ class FrameSource:
         without ``with_ids``.
     visible : ndarray of shape (n_frames, n_columns), bool
         Which samples are sent.
+    left_out : dict of str to int
+        Points of the file not sent, by kind (``"model outputs"``,
+        ``"computed points"``; see :meth:`from_c3d`); empty otherwise.
 
     Raises
     ------
@@ -327,6 +331,7 @@ class FrameSource:
         self.noise_mm = _real("noise_mm", noise_mm, low=0.0)
         self.with_ids = bool(with_ids)
         self.seed = _integer("seed", seed)
+        self.left_out: dict[str, int] = {}
         if names is None:
             names = [f"M{i}" for i in range(n_markers)]
         self.names = tuple(str(n) for n in names)
@@ -408,7 +413,12 @@ class FrameSource:
             None for the file's first / last frame.
         include_model_outputs : bool, default=False
             Also send the points declared as model outputs (``POINT:ANGLES``
-            etc.), which a capture system would never send.
+            etc.) and the points computed from the markers (virtual points
+            of a modelling package: joint centres, bone surfaces; found as
+            the offline labeler finds them,
+            :func:`~kdlabel.engine.fragments.computed_tracks`), which a
+            capture system would never send. How many were left out is in
+            :attr:`left_out`.
         rate_hz : float or None, default=None
             Override the file's point rate.
         **perturbations
@@ -437,13 +447,24 @@ class FrameSource:
             raise ValueError(f"{trial.path}: frames {first}..{last} requested, expected "
                              f"0 <= first <= last <= {n - 1} (the file has {n} frames)")
         keep = np.ones(trial.n_points, dtype=bool)
+        left_out = {}
         if not include_model_outputs:
             keep &= ~trial.is_model_output
+            left_out["model outputs"] = int(trial.is_model_output.sum())
+            if keep.any():
+                from kdlabel.engine.labeler import LabelOptions  # the offline labeler's tolerance
+
+                cand = np.flatnonzero(keep)
+                computed = computed_tracks(trial.points_mm[:, cand],
+                                           std_mm=LabelOptions().computed_std_mm,
+                                           max_samples=300, min_count=25)
+                keep[cand[computed]] = False
+                left_out["computed points"] = int(computed.sum())
         if not keep.any():
             raise ValueError(f"{trial.path}: no marker to send (all {trial.n_points} points "
-                             "are model outputs)")
+                             "are model outputs or computed points)")
         cols = np.flatnonzero(keep)
-        return cls(
+        source = cls(
             trial.points_mm[first:last + 1][:, cols],
             rate_hz=trial.rate_hz if rate_hz is None else rate_hz,
             names=[trial.names[c] for c in cols],
@@ -451,6 +472,8 @@ class FrameSource:
             first_frame=trial.first_frame + first,
             **perturbations,
         )
+        source.left_out = {k: v for k, v in left_out.items() if v}
+        return source
 
     @classmethod
     def synthetic(
@@ -569,6 +592,8 @@ class FrameSource:
         if self.with_ids:
             extras.append("tracking ids")
         text = f"{self.n_frames} frames, {self.n_markers} markers at {self.rate_hz:g} Hz"
+        if self.left_out:
+            text += " (left out: " + ", ".join(f"{n} {what}" for what, n in self.left_out.items()) + ")"
         return text + (" (" + ", ".join(extras) + ")" if extras else "")
 
 
@@ -1262,7 +1287,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     stress.add_argument("--seed", type=int_at_least(0), default=0, help="seed of all randomness "
                         "(default: 0)")
     stress.add_argument("--include-model-outputs", action="store_true",
-                        help="also send the file's model outputs (angles, forces...)")
+                        help="also send the file's model outputs (angles, forces...) and the "
+                        "points its model computed from the markers (joint centres, bone "
+                        "surfaces)")
 
     syn = parser.add_argument_group("synthetic subject (instead of a file)")
     syn.add_argument("--synthetic", action="store_true", help="publish a synthetic subject")

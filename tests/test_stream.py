@@ -22,7 +22,8 @@ import zmq.asyncio
 from _shared import shared_path
 from kdlabel.daemon.protocol import decode_frame
 from kdlabel.replay import stream
-from kdlabel.replay.c3dio import read_c3d
+from kdlabel.engine.markersets import builtin_marker_set
+from kdlabel.replay.c3dio import read_c3d, write_new_c3d
 from kdlabel.replay.stream import (
     FramePublisher,
     FrameSource,
@@ -149,13 +150,37 @@ def test_first_last_select_frames_and_number_them_like_the_file():
         FrameSource.from_c3d(path, first=316)
 
 
-def test_model_outputs_are_not_sent_unless_asked():
+def test_model_outputs_and_computed_points_are_not_sent_unless_asked():
     path = shared_path("pycgm_test_movement.c3d")  # 239 points, 80 of them model outputs
     trial = read_c3d(path)
     source = FrameSource.from_c3d(path, last=4)
-    markers = [n for n, out in zip(trial.names, trial.is_model_output) if not out]
-    assert source.names == tuple(markers)
-    assert FrameSource.from_c3d(path, last=4, include_model_outputs=True).n_markers == 239
+    # The model's computed points (PELO, LFEO ... : segment origins and axes, exactly rigid
+    # with the markers they come from) are left out too; every marker of the marker set
+    # stays.
+    assert source.left_out == {"model outputs": 80, "computed points": 74}
+    assert source.n_markers == 239 - 80 - 74
+    kept = set(source.names)
+    assert {"PELO", "LFEO", "RFEO"}.isdisjoint(kept)
+    assert set(builtin_marker_set("pig").markers) <= kept
+    assert not any(out for n, out in zip(trial.names, trial.is_model_output) if n in kept)
+    assert "left out: 80 model outputs, 74 computed points" in source.describe()
+    everything = FrameSource.from_c3d(path, last=4, include_model_outputs=True)
+    assert everything.n_markers == 239 and everything.left_out == {}
+
+
+def test_a_computed_point_in_a_written_file_is_not_sent(tmp_path):
+    rng = np.random.default_rng(2)
+    n = 200
+    markers = rng.normal(scale=300.0, size=(1, 4, 3)) + rng.normal(scale=20.0, size=(n, 4, 3))
+    markers += rng.normal(scale=0.3, size=markers.shape)  # camera noise: no two exactly rigid
+    # a joint centre computed at a fixed offset from marker A, inside the body
+    inward = markers.mean(axis=(0, 1)) - markers[:, 0].mean(axis=0)
+    centre = markers[:, :1] + 30.0 * inward / np.linalg.norm(inward)
+    path = tmp_path / "virtual.c3d"
+    write_new_c3d(path, labels=["A", "B", "C", "D", "AB0"],
+                  points_mm=np.concatenate([markers, centre], axis=1), rate_hz=100.0)
+    source = FrameSource.from_c3d(path)
+    assert source.names == ("A", "B", "C", "D") and source.left_out == {"computed points": 1}
 
 
 # ---------------------------------------------------------------------------
