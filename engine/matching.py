@@ -104,6 +104,13 @@ class MatchOptions:
         any one marker per segment allowed absent from the trial, at
         ``absent_penalty`` per bony marker, and keep that labeling when its
         total score is lower by more than ``absent_gain``.
+    elimination_std_mm, elimination_std_factor : float
+        A segment's last missing marker, a variable one, is given the one
+        unlabeled track rigid with all its labeled markers (propagation by
+        elimination) only when that track's distance stds to them are within
+        ``elimination_std_factor`` times the largest std among the labeled
+        markers themselves, or ``elimination_std_mm``, whichever is larger
+        (and within ``rigid_tol_mm``).
     shared_repair_gain : float
         A shared marker's track moves to a bony marker the child segment left
         out (the shared marker then absent, charged once) when the two
@@ -215,6 +222,8 @@ class MatchOptions:
     turn_penalty: float = 20.0
     max_turn_deg: float = 100.0
     absent_pass: bool = True
+    elimination_std_mm: float = 10.0
+    elimination_std_factor: float = 3.0
     absent_penalty: float = 12.0
     absent_gain: float = 30.0
     shared_repair_gain: float = 4.0
@@ -1511,7 +1520,8 @@ def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk, scale):
     changed = True
     while changed:
         changed = False
-        wants = {}          # segment -> (its missing marker, the unlabeled tracks rigid with it)
+        wants = {}          # segment -> (its missing marker, the unlabeled tracks rigid with it,
+        #                     those of them as steady as the segment itself)
         unl = np.flatnonzero(tm < 0)
         if unl.size == 0:
             break
@@ -1522,19 +1532,30 @@ def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk, scale):
             labeled = [mk[m] for m in idx if mk[m] >= 0]
             if len(missing) != 1 or len(labeled) < 2:
                 continue
-            ok = np.all(mt.s[np.ix_(unl, labeled)] <= tol, axis=1)
-            wants[seg.name] = (missing[0], set(unl[ok].tolist()))
-        for name, (m, cand) in wants.items():
+            # Rigid with them as they are with each other: within the segment's own spread of
+            # distances (times elimination_std_factor), not merely the matching's loose
+            # rigid_tol_mm (a walk's centre-of-mass point keeps to 24 mm of a forearm that
+            # keeps to 3 mm; the thigh wand keeps to 29 mm of a shank that keeps to 2).
+            # The candidates are those within rigid_tol_mm (one, or the marker is not filled);
+            # it must also pass the segment's own spread.
+            own = mt.s[np.ix_(labeled, labeled)]
+            own = float(np.nanmax(np.where(np.eye(len(labeled), dtype=bool), np.nan, own)))
+            tol_seg = max(mt.o.elimination_std_mm, mt.o.elimination_std_factor * own)
+            std = mt.s[np.ix_(unl, labeled)]
+            ok = np.all(std <= tol, axis=1)
+            wants[seg.name] = (missing[0], set(unl[ok].tolist()),
+                               set(unl[ok & np.all(std <= tol_seg, axis=1)].tolist()))
+        for name, (m, cand, steady) in wants.items():
             # Only a variable marker: a bony one the matching left out was left out because
             # its shape fits no track (absent from the trial), and a track rigid with the rest
             # is then a neighbour's (the pelvis without RBWT took T10, which the thorax had left
             # out). And not a track that is just as much another segment's only candidate
             # (one among others there is fine: the forearm's FRM track, which the hand could
             # also take, goes to the forearm, and the hand is left with its FIN).
-            if not mt.variable[m] or len(cand) != 1:
+            if not mt.variable[m] or len(cand) != 1 or not steady:
                 continue
             (j,) = cand
-            rivals = [other for other, (_, c) in wants.items() if other != name and c == {j}]
+            rivals = [other for other, (_, c, _) in wants.items() if other != name and c == {j}]
             if rivals:
                 # The only candidate of two segments (the forearm's FRM and the hand's FIN when
                 # the finger's track is not in the window): the segment whose template puts its

@@ -169,6 +169,18 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     assert sc.false == 0.0, msg
     assert sc.correct >= 0.97, msg
 
+def test_elimination_needs_a_track_as_steady_as_the_segment():
+    """Without LKNE on cmu_06_01_probable, the shank {LSHN, LANK} (its knee absent) was left
+    with LSHN missing and one unlabeled track within the matching's rigid tolerance (30 mm) of
+    both: the thigh wand LTHI (distance std 29 mm, against 1.8 mm between LSHN's and LANK's
+    tracks), which elimination then called LSHN in every frame. Elimination now also wants the
+    track within 3 times the segment's own spread (10 mm at least). LKNE itself still lands on
+    LSHN's point (the known absent-knee case), which leaves LSHN missed, not false."""
+    # (with fragmentation seed 1; the default seed's fragments never gave the case)
+    sc, _ = run_case("cmu41", "cmu_02_05.c3d", "cmu_06_01_probable.c3d", absent=("LKNE",), seed=1)
+    assert sc.per_marker_false.get("LSHN", 0) == 0, f"{sc}; false {sc.per_marker_false}"
+
+
 def test_model_build_keeps_extra_markers_not_model_points():
     """``model build`` keeps a trial's unlabeled extra markers as segment extras, never the
     points a model computed: pycgm_test_static's 38 extra leg markers sit on the shanks and
