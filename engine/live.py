@@ -2550,7 +2550,13 @@ class LiveLabeler:
         r, c = _assign(cost, gate)
         if r.size < mk.size:
             n_near = r.size
-            r, c = self._wide_matches(cost, gate, np.minimum(o.wide_factor * gate, o.wide_cap_mm), r, c)
+            wide = np.minimum(o.wide_factor * gate, o.wide_cap_mm)
+            # A marker the calibration never saw is predicted from the template (its error
+            # unknown): only within its gate (a ghost by an absent forearm marker was taken
+            # 41 mm off); the relabeling finds it otherwise, by its rigidity.
+            n_rig = int(rig_ok.sum())
+            wide[:n_rig] = np.where(np.isinf(pred.err_mm[mk[:n_rig]]), gate[:n_rig], wide[:n_rig])
+            r, c = self._wide_matches(cost, gate, wide, r, c)
             if r.size > n_near:
                 keep = self._steady(mk[r[n_near:]], p[rows[unl[c[n_near:]]]], pos_ext)
                 r = np.concatenate([r[:n_near], r[n_near:][keep]])
