@@ -754,8 +754,10 @@ class TruthScore:
 class TruthScorer:
     """Scores labels against the labeled trajectories that were replayed.
 
-    Stream frame ``f`` is compared with truth row ``f % n_rows`` (replay's
-    default running frame index, ``--loop`` included); markers are matched
+    Stream frame ``f`` is compared with truth row ``(f - frame_offset) % n_rows``
+    (``frame_offset`` 0: replay's default running frame index, ``--loop``
+    included; the file's first C3D frame number for ``--c3d-frames``, see
+    :meth:`from_c3d`); markers are matched
     by name and a label is correct when it lies within ``tol_mm`` of the
     true position.  Frames in state ``calibrating`` are not scored.
 
@@ -767,10 +769,12 @@ class TruthScorer:
         True positions, mm, NaN where missing.
     tol_mm : float, default=DEFAULT_TRUTH_TOL_MM
         Largest distance of a correct label, mm (> 0).
+    frame_offset : int, default=0
+        The stream's frame number of truth row 0.
     """
 
     def __init__(self, *, names: Sequence[str], points_mm: Any,
-                 tol_mm: float = DEFAULT_TRUTH_TOL_MM) -> None:
+                 tol_mm: float = DEFAULT_TRUTH_TOL_MM, frame_offset: int = 0) -> None:
         points = np.asarray(points_mm, dtype=np.float64)
         if points.ndim != 3 or points.shape[2] != 3 or points.shape[0] < 1:
             raise ValueError("points_mm: expected shape (n_rows >= 1, n_markers, 3), got "
@@ -779,8 +783,11 @@ class TruthScorer:
             raise ValueError(f"names: expected {points.shape[1]} names, got {len(names)}")
         if not (isinstance(tol_mm, (int, float)) and math.isfinite(tol_mm) and tol_mm > 0):
             raise ValueError(f"tol_mm: expected a number > 0, got {tol_mm!r}")
+        if isinstance(frame_offset, bool) or not isinstance(frame_offset, (int, np.integer)):
+            raise ValueError(f"frame_offset: expected an integer, got {frame_offset!r}")
         self.points_mm = points
         self.tol_mm = float(tol_mm)
+        self.frame_offset = int(frame_offset)
         self._column: dict[str, int] = {}
         for i, name in enumerate(names):
             self._column.setdefault(str(name), i)
@@ -788,7 +795,8 @@ class TruthScorer:
 
     @classmethod
     def from_c3d(cls, path: str | os.PathLike, *, first: int | None = None,
-                 last: int | None = None, tol_mm: float = DEFAULT_TRUTH_TOL_MM) -> TruthScorer:
+                 last: int | None = None, tol_mm: float = DEFAULT_TRUTH_TOL_MM,
+                 c3d_frames: bool = False) -> TruthScorer:
         """Truth from the labeled C3D file that was replayed.
 
         Parameters
@@ -798,6 +806,11 @@ class TruthScorer:
             The frames that were replayed (``kdlabel replay --first/--last``),
             0-based positions in the file, inclusive.
         tol_mm : float, default=DEFAULT_TRUTH_TOL_MM
+        c3d_frames : bool, default=False
+            The stream's frame numbers are the file's own (``kdlabel replay
+            --c3d-frames``: 0-based like
+            :attr:`~kdlabel.replay.c3dio.C3DTrial.first_frame`) instead of a
+            running index from 0.
 
         Raises
         ------
@@ -813,7 +826,8 @@ class TruthScorer:
         if not 0 <= first <= last < n:
             raise ValueError(f"{trial.path}: frames {first}..{last} requested, expected "
                              f"0 <= first <= last <= {n - 1}")
-        return cls(names=trial.names, points_mm=trial.points_mm[first:last + 1], tol_mm=tol_mm)
+        return cls(names=trial.names, points_mm=trial.points_mm[first:last + 1], tol_mm=tol_mm,
+                   frame_offset=trial.first_frame + first if c3d_frames else 0)
 
     def _map(self, markers: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
         cached = self._maps.get(markers)
@@ -827,7 +841,7 @@ class TruthScorer:
         if msg.state == "calibrating":
             return TruthScore()
         model_idx, truth_cols = self._map(msg.markers)
-        true = self.points_mm[msg.frame % self.points_mm.shape[0], truth_cols]
+        true = self.points_mm[(msg.frame - self.frame_offset) % self.points_mm.shape[0], truth_cols]
         got = msg.positions_mm[model_idx].astype(np.float64)
         labeled = (msg.index[model_idx] >= 0) & np.isfinite(got).all(axis=1)
         present = np.isfinite(true).all(axis=1)
@@ -985,6 +999,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     truth.add_argument("--truth", metavar="IN.c3d",
                        help="the labeled C3D file that kdlabel replay sends: score the labels "
                        "(stream frame k = file frame k, replay's default numbering)")
+    truth.add_argument("--c3d-frames", action="store_true",
+                       help="the stream's frame numbers are the file's (replay --c3d-frames)")
     truth.add_argument("--truth-first", type=int_at_least(0), metavar="N",
                        help="replay's --first, if it was given")
     truth.add_argument("--truth-last", type=int_at_least(0), metavar="M",
@@ -1062,7 +1078,8 @@ def run(args: argparse.Namespace) -> int:
         truth = None
         if args.truth is not None:
             truth = TruthScorer.from_c3d(args.truth, first=args.truth_first,
-                                         last=args.truth_last, tol_mm=args.truth_tol_mm)
+                                         last=args.truth_last, tol_mm=args.truth_tol_mm,
+                                         c3d_frames=args.c3d_frames)
         if args.output is not None:
             folder = os.path.dirname(os.path.abspath(args.output))
             if not os.path.isdir(folder):

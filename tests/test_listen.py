@@ -335,6 +335,15 @@ def test_truth_scorer_from_the_replayed_file():
                        index=np.arange(m), confidence=np.ones(m))
     s = scorer.score(decode_labels(parts))
     assert (s.correct, s.wrong, s.missed) == (m, 0, 0)
+    # replay --c3d-frames --first 10: the stream's frame numbers are the file's own
+    by_c3d = TruthScorer.from_c3d(path, first=10, last=19, c3d_frames=True)
+    assert by_c3d.frame_offset == trial.first_frame + 10
+    parts = enc.encode(frame=trial.first_frame + 13, t_capture_ns=0, t_received_ns=0,
+                       state="labeling", calibration="", positions_mm=trial.points_mm[13],
+                       index=np.arange(m), confidence=np.ones(m))
+    s = by_c3d.score(decode_labels(parts))
+    assert (s.correct, s.wrong, s.missed) == (m, 0, 0)
+    assert scorer.score(decode_labels(parts)).correct < m   # the index numbering's row is another
 
 
 def test_live_summary_lines_and_status_line():
