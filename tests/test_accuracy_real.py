@@ -101,6 +101,29 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
 
 
 
+_LTO0 = _xfail("measured 97.6 % correct, 2.4 % false: LTOE on LTO0, a virtual toe point of the file's "
+               "model 13 mm from it that is not exactly rigid with anything (std 5.5 mm), which the foot "
+               "fits 0.3-0.4 better (subject 16's toe markers sit 201 mm from the ankle, the template's "
+               "167); the fragmented copy (asserted above) gets LTOE")
+RECORDED_CASES = [
+    ("cmu41", "builtin", "cmu_06_01_probable.c3d"),
+    ("cmu41", "builtin", "cmu_07_01.c3d"),
+    ("cmu41", "builtin", "cmu_07_12.c3d"),
+    pytest.param("cmu41", "builtin", "cmu_16_07.c3d", marks=_LTO0),
+    ("pig", "builtin", "pig_BELT_C_motion.c3d"),
+]
+
+
+@pytest.mark.parametrize("marker_set, template_source, trial_name", RECORDED_CASES,
+                         ids=[_case_id(c) for c in RECORDED_CASES])
+def test_recorded_real_trial_builtin_template(marker_set, template_source, trial_name):
+    """The same thresholds on the trials as recorded (columns shuffled, not fragmented)."""
+    sc, res = run_case(marker_set, template_source, trial_name, fragmented=False)
+    msg = f"{trial_name} (recorded) with template {template_source}: {sc}; false {sc.per_marker_false}"
+    assert sc.correct >= CORRECT_MIN, msg
+    assert sc.false <= FALSE_MAX, msg
+
+
 # Real trials with one marker removed entirely (template from another subject, fragmented).
 # Measured over 10 markers x 4 CMU trials: no false label in 35 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
