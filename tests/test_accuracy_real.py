@@ -105,13 +105,17 @@ _LTO0 = _xfail("measured 97.6 % correct, 2.4 % false: LTOE on LTO0, a virtual to
                "model 13 mm from it that is not exactly rigid with anything (std 5.5 mm), which the foot "
                "fits 0.3-0.4 better (subject 16's toe markers sit 201 mm from the ankle, the template's "
                "167); the fragmented copy (asserted above) gets LTOE")
-RECORDED_CASES = [
-    ("cmu41", "builtin", "cmu_06_01_probable.c3d"),
-    ("cmu41", "builtin", "cmu_07_01.c3d"),
-    ("cmu41", "builtin", "cmu_07_12.c3d"),
-    pytest.param("cmu41", "builtin", "cmu_16_07.c3d", marks=_LTO0),
-    ("pig", "builtin", "pig_BELT_C_motion.c3d"),
-]
+
+
+def _recorded(case):
+    """A built-in-template case of CASES, for the trial as recorded (its marks kept)."""
+    values = case.values if hasattr(case, "values") else case
+    marks = (_LTO0,) if values[2] == "cmu_16_07.c3d" else getattr(case, "marks", ())
+    return pytest.param(*values, marks=marks)
+
+
+RECORDED_CASES = [_recorded(c) for c in CASES
+                  if (c.values if hasattr(c, "values") else c)[1] == "builtin"]
 
 
 @pytest.mark.parametrize("marker_set, template_source, trial_name", RECORDED_CASES,
