@@ -100,7 +100,6 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
     assert sc.false <= FALSE_MAX, msg
 
 
-
 _LTO0 = _xfail("measured 97.6 % correct, 2.4 % false: LTOE on LTO0, a virtual toe point of the file's "
                "model 13 mm from it that is not exactly rigid with anything (std 5.5 mm), which the foot "
                "fits 0.3-0.4 better (subject 16's toe markers sit 201 mm from the ankle, the template's "
