@@ -1506,6 +1506,12 @@ class LiveLabeler:
         self._m = len(self.markers)
         ms = template.marker_set
         self._segment_of = [ms.segments_of(name)[0] if ms.segments_of(name) else "" for name in self.markers]
+        # (m + 1, m + 1) bool: markers on a common segment (row and column m: a predictor's
+        # padded partner slot, no marker).
+        self._mates = np.zeros((self._m + 1, self._m + 1), dtype=bool)
+        for seg in ms.segments:
+            idx = ms.segment_indices(seg.name)
+            self._mates[np.ix_(idx, idx)] = True
         o = self.options
         self.rate_hz_ = float(o.default_rate_hz)
         self._rate_known = False
@@ -1994,12 +2000,7 @@ class LiveLabeler:
         self._reid = _Reidentifier(pred, self._gate)
         # _steady's partner of each marker, per partner slot: the rank of its distance spread,
         # segment mates (no joint in between) before all others.
-        ms = self.template.marker_set
-        mates = np.zeros((self._m + 1, self._m + 1), dtype=bool)
-        for seg in ms.segments:
-            idx = ms.segment_indices(seg.name)
-            mates[np.ix_(idx, idx)] = True
-        mate = mates[np.arange(self._m)[:, None], pred.partners] & pred.real
+        mate = self._mates[np.arange(self._m)[:, None], pred.partners] & pred.real
         self._steady_rank = np.where(pred.real, pred.std_mm + np.where(mate, 0.0, 1e6), np.inf)
         self._res_base = np.full(self._m, np.nan)
         self._bad_count = np.zeros(self._m, dtype=np.int64)
@@ -2553,7 +2554,8 @@ class LiveLabeler:
             wide = np.minimum(o.wide_factor * gate, o.wide_cap_mm)
             # A marker the calibration never saw is predicted from the template (its error
             # unknown): only within its gate (a ghost by an absent forearm marker was taken
-            # 41 mm off); the relabeling finds it otherwise, by its rigidity.
+            # 41 mm off); the relabeling finds it otherwise, by its rigidity. (mk: the markers
+            # predicted from their partners first, then those carried on from the last frame.)
             n_rig = int(rig_ok.sum())
             wide[:n_rig] = np.where(np.isinf(pred.err_mm[mk[:n_rig]]), gate[:n_rig], wide[:n_rig])
             r, c = self._wide_matches(cost, gate, wide, r, c)

@@ -1532,12 +1532,11 @@ def _fill_by_elimination(mt: _Matcher, template: Template, tm, tc, mk, scale):
             labeled = [mk[m] for m in idx if mk[m] >= 0]
             if len(missing) != 1 or len(labeled) < 2:
                 continue
-            # Rigid with them as they are with each other: within the segment's own spread of
-            # distances (times elimination_std_factor), not merely the matching's loose
-            # rigid_tol_mm (a walk's centre-of-mass point keeps to 24 mm of a forearm that
-            # keeps to 3 mm; the thigh wand keeps to 29 mm of a shank that keeps to 2).
-            # The candidates are those within rigid_tol_mm (one, or the marker is not filled);
-            # it must also pass the segment's own spread.
+            # Candidates: the tracks within the matching's rigid_tol_mm of every labeled marker
+            # (exactly one, or the marker is not filled); that one must also be rigid with them
+            # as they are with each other, within elimination_std_factor times their own
+            # largest std (a walk's centre-of-mass point keeps to 24 mm of a forearm that keeps
+            # to 3 mm; the thigh wand keeps to 29 mm of a shank that keeps to 2).
             own = mt.s[np.ix_(labeled, labeled)]
             own = float(np.nanmax(np.where(np.eye(len(labeled), dtype=bool), np.nan, own)))
             tol_seg = max(mt.o.elimination_std_mm, mt.o.elimination_std_factor * own)
