@@ -547,6 +547,15 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         nb = np.flatnonzero(exact[j] & apart[j])
         if nb.size >= 4 and (exact[np.ix_(nb, nb)] & apart[np.ix_(nb, nb)]).sum() >= 6:
             flagged[j] = True
+    # A point exact with three points of such a group, themselves exact with each other, is
+    # one more of them, though it misses the fourth (a foot model's toe point at 0.044 mm
+    # from one of its five, 0.03 from the others): a measured marker is never that rigid
+    # with points computed from other markers.
+    if flagged.any():
+        for j in np.flatnonzero(~flagged & ((exact & flagged[None]).sum(1) >= 3)):
+            nb = np.flatnonzero(exact[j] & apart[j] & flagged)
+            if nb.size >= 3 and (exact[np.ix_(nb, nb)] & apart[np.ix_(nb, nb)]).sum() >= 6:
+                flagged[j] = True
     # Segment axes: three or more points at *identical* distances from a common point at every
     # frame are the ends of a computed frame's axes (a segment's anterior, lateral and proximal
     # axis points around its origin). Two alone may be markers with the common point computed

@@ -100,17 +100,10 @@ def test_fragmented_real_trial(marker_set, template_source, trial_name):
     assert sc.false <= FALSE_MAX, msg
 
 
-_LTO0 = _xfail("measured 97.6 % correct, 2.4 % false: LTOE on LTO0, a virtual toe point of the file's "
-               "model 13 mm from it that is not exactly rigid with anything (std 5.5 mm), which the foot "
-               "fits 0.3-0.4 better (subject 16's toe markers sit 201 mm from the ankle, the template's "
-               "167); the fragmented copy (asserted above) gets LTOE")
-
-
 def _recorded(case):
     """A built-in-template case of CASES, for the trial as recorded (its marks kept)."""
     values = case.values if hasattr(case, "values") else case
-    marks = (_LTO0,) if values[2] == "cmu_16_07.c3d" else getattr(case, "marks", ())
-    return pytest.param(*values, marks=marks)
+    return pytest.param(*values, marks=getattr(case, "marks", ()))
 
 
 RECORDED_CASES = [_recorded(c) for c in CASES
@@ -120,7 +113,11 @@ RECORDED_CASES = [_recorded(c) for c in CASES
 @pytest.mark.parametrize("marker_set, template_source, trial_name", RECORDED_CASES,
                          ids=[_case_id(c) for c in RECORDED_CASES])
 def test_recorded_real_trial_builtin_template(marker_set, template_source, trial_name):
-    """The same thresholds on the trials as recorded (columns shuffled, not fragmented)."""
+    """The same thresholds on the trials as recorded (columns shuffled, not fragmented). On
+    cmu_16_07 as recorded, LTOE went to LTO0, a point of the file's foot model 13 mm from it
+    that the computed-point test missed (0.044 mm from one of its group's five, 0.03 from the
+    others; 97.6 % / 2.4 %): a point exact with three points of a flagged group is now flagged
+    too."""
     sc, res = run_case(marker_set, template_source, trial_name, fragmented=False)
     msg = f"{trial_name} (recorded) with template {template_source}: {sc}; false {sc.per_marker_false}"
     assert sc.correct >= CORRECT_MIN, msg

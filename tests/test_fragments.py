@@ -18,6 +18,7 @@ from kdlabel.engine.fragments import (
 from kdlabel.engine.kdtree import axis_rotation
 from kdlabel.engine.perturb import make_unlabeled
 from kdlabel.engine.rigid import apply_transform, fit_transform
+from kdlabel.engine.stats import distance_std
 from kdlabel.engine.synthetic import generate_trial
 
 NAN = np.nan
@@ -329,6 +330,25 @@ def test_computed_tracks_group_with_gaps_and_sizes(computed_scene):
     assert not computed_tracks(c)[:41].any()
     assert computed_tracks(np.zeros((10, 1, 3))).shape == (1,)
     assert not computed_tracks(np.full((10, 3, 3), NAN)).any()
+
+
+def test_computed_tracks_point_exact_with_three_of_a_group(computed_scene):
+    """A foot model's five points: three exact with each other and with the two others, which
+    are each a little looser with one another (cmu_16_07's LTO0 and LTOE1: 0.044 mm between them,
+    0.03 mm to the other three). The three have four exact partners and are flagged; the two have
+    only three, and are flagged for being exact with three flagged points that are exact with
+    each other."""
+    pts, _ = computed_scene
+    body = pts[:, :41]
+    core = pts[:, GROUP[:3]]
+    rng = np.random.default_rng(4)
+    two = pts[:, GROUP[3:5]] + rng.normal(0.0, 0.032, size=pts[:, GROUP[3:5]].shape)
+    q = np.concatenate([body, core, two], axis=1)
+    sd = distance_std(q)[0]
+    assert sd[44, 41:44].max() < 0.04 and sd[45, 41:44].max() < 0.04 and sd[44, 45] > 0.04
+    np.testing.assert_array_equal(np.flatnonzero(computed_tracks(q, std_mm=0.04)), [41, 42, 43, 44, 45])
+    # Without the three, the two are a lone pair of marker-like points (not exact): kept
+    assert not computed_tracks(np.concatenate([body, two], axis=1), std_mm=0.04).any()
 
 
 def _equal_distance_ends_plain(q, o, ro, members, size, strict_mm):
