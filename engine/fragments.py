@@ -417,6 +417,10 @@ def _near_equal_groups(count, mean_d, need, *, max_mean_mm=800.0, link_mm=3.0, m
         yield int(rows[r0[lo]]), members[lo:hi], size[lo:hi]
 
 
+#: A pair of tracks is exact (see computed_tracks) only when its distance std is also below
+#: this fraction of the smaller of the two tracks' position stds (the larger of x, y, z).
+_EXACT_MOTION_RATIO = 0.2
+
 #: Frames on which computed_tracks screens a group's equal distances before all of them.
 _SCREEN_FRAMES = 24
 
@@ -534,12 +538,20 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     sd = st.std(min_count=min(min_count, max(2, rows.size // 2)))
     mean = st.mean()
     np.fill_diagonal(sd, np.inf)
-    exact = np.where(np.isnan(sd), False, sd < std_mm)
+    # Exact only relative to how much the two points move: markers that stand still (feet on
+    # the floor through a lift, a static trial's heel) keep their distances to camera noise,
+    # as their positions do (distance std 0.4-1.8 times the position's); points computed from
+    # markers keep them far better than they move (at most 0.023 times, static trials too).
+    with np.errstate(invalid="ignore"):
+        motion = np.nanmax(np.nanstd(q, axis=0), axis=1)                      # (n,) mm
+    moving = np.minimum.outer(motion, motion) * _EXACT_MOTION_RATIO
+    sd_moving = np.where(sd < np.nan_to_num(moving, nan=0.0), sd, np.inf)
+    exact = np.where(np.isnan(sd), False, sd_moving < std_mm)
     # Points computed by a model from one marker, or as a frame's axes, are exact to rounding;
     # the rules that single out individual points ask for that (rigid plates come close to
     # std_mm over short fragments, never this close).
     strict_mm = std_mm / 4.0
-    strict = np.where(np.isnan(sd), False, sd < strict_mm)
+    strict = np.where(np.isnan(sd), False, sd_moving < strict_mm)
     apart = np.where(np.isnan(mean), False, mean > 5.0)
     # Groups of at least five: rigid marker clusters (plates of three or four markers) can come
     # close to exact over short fragments; computed bone surfaces come by the dozen.

@@ -52,3 +52,34 @@ def test_no_marker_is_taken_for_a_model_point_in_fragments(belt, seed):
         cols = np.flatnonzero(np.isin(names[src], group))
         left = int(seen[:, cols[~flagged[cols]]].sum())
         assert left <= 0.05 * seen[:, cols].sum(), f"{group}: {left} samples not flagged"
+
+
+@pytest.mark.parametrize("name, expected", [
+    ("vicon_athlete_and_bar.c3d", {"BL"}),       # the bar's left end: far from the body
+    ("qtm_numbered_labels_JH_01.c3d", set()),
+    ("qtm_auc_static.c3d", set()),
+])
+def test_markers_standing_still_are_not_model_points(name, expected):
+    """Markers that do not move keep their distances to camera noise, as their positions do:
+    the athlete's feet through the lift (LTOE, LM5, RMALL, RMALM, RHEE, RTOE, RM5, with the bar's
+    BR: position std 0.02-0.06 mm), ten still markers of a Qualisys trial and a static trial's
+    RHEE were taken for computed points (distance std below 0.04 mm), and left out of labeling
+    and replay. Exact now also means well below how much the points move (distance std under 0.2
+    of the position std; Nexus' computed points reach 0.023 in static trials too)."""
+    trial = read_c3d(shared_path(name))
+    keep = np.flatnonzero(~trial.is_model_output)
+    got = computed_tracks(trial.points_mm[:, keep], std_mm=0.04, max_samples=300, min_count=25)
+    assert {trial.names[keep[i]] for i in np.flatnonzero(got)} == expected
+
+
+@pytest.mark.parametrize("name", ["pig_BELT_C_static.c3d", "pycgm_test_static.c3d"])
+def test_model_points_of_static_trials_still_found(name):
+    """Static trials: the subject hardly moves, but Nexus' points move with the markers they
+    are computed from far more than their distances vary (68 of each file, duplicates kept)."""
+    trial = read_c3d(shared_path(name))
+    keep = np.flatnonzero(~trial.is_model_output)
+    got = computed_tracks(trial.points_mm[:, keep], std_mm=0.04, max_samples=300, min_count=25)
+    assert got.sum() >= 68
+    ms = builtin_marker_set("pig")
+    markers = truth_markers([trial.names[i] for i in keep], ms) >= 0
+    assert not (got & markers).any()
