@@ -455,9 +455,11 @@ class FrameSource:
                 from kdlabel.engine.labeler import LabelOptions  # the offline labeler's tolerance
 
                 cand = np.flatnonzero(keep)
+                # Exactness only: a measured point far from the body (a reflection across the
+                # room, a barbell's end) is what a capture system sends too.
                 computed = computed_tracks(trial.points_mm[:, cand],
                                            std_mm=LabelOptions().computed_std_mm,
-                                           max_samples=300, min_count=25)
+                                           max_samples=300, min_count=25, body_radius_mm=np.inf)
                 keep[cand[computed]] = False
                 left_out["computed points"] = int(computed.sum())
         if not keep.any():

@@ -183,6 +183,13 @@ def test_a_computed_point_in_a_written_file_is_not_sent(tmp_path):
     assert source.names == ("A", "B", "C", "D") and source.left_out == {"computed points": 1}
 
 
+def test_measured_points_far_from_the_body_are_sent():
+    # vicon_PLB4_walk's *37 and *48 are far from the body in most frames (the labeler's test
+    # for angles stored as points flags them); a capture system sends such points too.
+    source = FrameSource.from_c3d(shared_path("vicon_PLB4_walk.c3d"))
+    assert {"*37", "*48"} <= set(source.names) and source.left_out == {}
+
+
 # ---------------------------------------------------------------------------
 # FrameSource: conventions, perturbations, reproducibility
 # ---------------------------------------------------------------------------
