@@ -40,7 +40,7 @@ from .subject import SubjectModel
 from .template import Template, vertical_axis
 
 __all__ = ["LabelingError", "LabelOptions", "LabelResult", "label_trial", "METHODS", "Calibration",
-           "calibrate"]
+           "calibrate", "computed_columns"]
 
 log = logging.getLogger(__name__)
 
@@ -203,6 +203,32 @@ class LabelResult:
         f, k = np.nonzero(self.assignment >= 0)
         out[f, self.assignment[f, k]] = True
         return out
+
+
+def computed_columns(points_mm: np.ndarray, options: LabelOptions | None = None, *,
+                     far_from_body: bool = True) -> np.ndarray:
+    """The columns the labeler takes for model outputs, not markers (:func:`computed_tracks`
+    with the labeler's settings).
+
+    Parameters
+    ----------
+    points_mm : ndarray of shape (n_frames, n_columns, 3)
+        NaN = missing.
+    options : LabelOptions, optional
+        Its ``computed_std_mm`` (None: no column is flagged).
+    far_from_body : bool, default=True
+        Also flag points far from the body (non-positions stored as points); False keeps
+        only the exactness rules (a measured point far away is still a measured point).
+
+    Returns
+    -------
+    ndarray of shape (n_columns,) bool
+    """
+    o = options or LabelOptions()
+    if not o.computed_std_mm:
+        return np.zeros(np.shape(points_mm)[1], dtype=bool)
+    return computed_tracks(points_mm, std_mm=o.computed_std_mm, max_samples=300, min_count=25,
+                           **({} if far_from_body else {"body_radius_mm": np.inf}))
 
 
 def _validate_points(points_mm, rate_hz):
@@ -740,8 +766,7 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     p, n_dup = remove_duplicates(p, copy=False)     # p is _validate_points' copy
     # Model outputs take no part in calibration and never take a label. Detected on the
     # input columns, before stitching could blend a computed point into a marker's track.
-    computed = (computed_tracks(p, std_mm=o.computed_std_mm, max_samples=300, min_count=25) if o.computed_std_mm
-                else np.zeros(n_cols, dtype=bool))
+    computed = computed_columns(p, o)
     if computed.any():
         p[:, computed] = np.nan                      # p is the labeler's own copy
     max_jump = 250.0 * 120.0 / rate_hz

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 
 from kdlabel.engine._util import missing_points
-from kdlabel.engine.fragments import computed_tracks
-from kdlabel.engine.labeler import METHODS, LabelingError, LabelOptions, LabelResult, label_trial
+from kdlabel.engine.labeler import (METHODS, LabelingError, LabelResult, computed_columns,
+                                    label_trial)
 from kdlabel.engine.builtin import builtin_template
 from kdlabel.engine.markersets import BUILTIN_MARKER_SETS, MarkerSet
 from kdlabel.engine.template import Template, TemplateError, build_template, find_swapped_labels
@@ -194,12 +194,8 @@ def _extra_points(trial: C3DTrial, cols: dict[str, list[int]], points: np.ndarra
     cand = [j for j in range(len(trial.names)) if j not in taken and not trial.is_model_output[j]]
     if not cand:
         return None
-    std_mm = LabelOptions().computed_std_mm
-    if std_mm:
-        both = np.concatenate([points, trial.points_mm[:, cand]], axis=1)
-        computed = computed_tracks(both, std_mm=std_mm, max_samples=300, min_count=25)[points.shape[1]:]
-    else:
-        computed = np.zeros(len(cand), dtype=bool)
+    both = np.concatenate([points, trial.points_mm[:, cand]], axis=1)
+    computed = computed_columns(both)[points.shape[1]:]
     keep = [j for j, c in zip(cand, computed) if not c]
     logger.debug("%s: %d extra points for the template (%d computed left out)", trial.path, len(keep),
                  len(cand) - len(keep))

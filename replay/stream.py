@@ -66,7 +66,6 @@ from ._signals import stop_on_signals
 from kdlabel.daemon.protocol import FRAMES_TOPIC, DTYPES, ProtocolError, encode_frame
 from kdlabel.engine import perturb
 from kdlabel.engine._util import missing_points
-from kdlabel.engine.fragments import computed_tracks
 from kdlabel.engine.synthetic import (
     SYNTHETIC_MARKER_SETS,
     SYNTHETIC_MOTIONS,
@@ -416,7 +415,7 @@ class FrameSource:
             etc.) and the points computed from the markers (virtual points
             of a modelling package: joint centres, bone surfaces; found as
             the offline labeler finds them,
-            :func:`~kdlabel.engine.fragments.computed_tracks`), which a
+            :func:`~kdlabel.engine.labeler.computed_columns`), which a
             capture system would never send. How many were left out is in
             :attr:`left_out`.
         rate_hz : float or None, default=None
@@ -452,14 +451,12 @@ class FrameSource:
             keep &= ~trial.is_model_output
             left_out["model outputs"] = int(trial.is_model_output.sum())
             if keep.any():
-                from kdlabel.engine.labeler import LabelOptions  # the offline labeler's tolerance
+                from kdlabel.engine.labeler import computed_columns  # heavy: only when needed
 
                 cand = np.flatnonzero(keep)
                 # Exactness only: a measured point far from the body (a reflection across the
                 # room, a barbell's end) is what a capture system sends too.
-                computed = computed_tracks(trial.points_mm[:, cand],
-                                           std_mm=LabelOptions().computed_std_mm,
-                                           max_samples=300, min_count=25, body_radius_mm=np.inf)
+                computed = computed_columns(trial.points_mm[:, cand], far_from_body=False)
                 keep[cand[computed]] = False
                 left_out["computed points"] = int(computed.sum())
         if not keep.any():
