@@ -174,6 +174,14 @@ class MatchOptions:
         :attr:`~kdlabel.engine.template.SegmentModel.extras_dist_mm`): weight
         of an extra point that no track explains, and the spread of its
         distances (absolute, scaled, plus relative to the distance).
+    extra_std_mm : float
+        An extra's distance to a hypothesis track counts by how rigid the pair
+        is in the trial: weight ``1 / (1 + (std / extra_std_mm)**2)`` (0: all
+        alike). A wand's cluster markers move with each other to 1 mm, a knee
+        marker slides on the thigh by 5 mm and sits 20 mm off the static's
+        place in a walk: the cluster's distances tell which point is the wand
+        marker, the knee's do not (pycgm_test_movement's LTHI and the wand
+        cluster marker 61 mm from it). 0 gives every distance the same weight.
     best_first : bool
         Enumerate a segment's assignments best placement first (up to
         *max_hypotheses*), not depth first.
@@ -253,6 +261,7 @@ class MatchOptions:
     extra_weight: float = 1.0
     extra_abs_mm: float = 8.0
     extra_rel: float = 0.05
+    extra_std_mm: float = 3.0
     use_kdtree: bool = True
 
 
@@ -530,7 +539,8 @@ class _Matcher:
         Each extra point should have a track, rigid with the hypothesis' and
         none of them, at the template's distances (at the subject's scale)
         from the hypothesis' tracks: per extra, the saturating cost of the
-        best such track, summed over extras.
+        best such track, summed over extras. A track's distances count by how
+        rigid they are in the trial (:attr:`MatchOptions.extra_std_mm`).
         """
         o = self.o
         dt = sm.extras_dist_mm[:, idx_l]                                  # (k, a)
@@ -543,7 +553,12 @@ class _Matcher:
         sd = o.extra_abs_mm * scale + o.extra_rel * scale * dt            # (k, a)
         z2 = np.minimum(((m[None] - scale * dt[:, None, None, :]) / sd[:, None, None, :]) ** 2, 25.0)
         known = ~np.isnan(dt)[:, None, None, :]
-        c = np.where(known, _rho(np.where(known, z2, 0.0)), 0.0).sum(-1) / known.sum(-1)   # (k, n, H)
+        if o.extra_std_mm > 0:
+            # (1, n, H, a): weight of each distance by the pair's std in the trial
+            wgt = known / (1.0 + (np.minimum(self.s[:, trs], 1e3) / o.extra_std_mm) ** 2)[None]
+            c = (wgt * _rho(np.where(known, z2, 0.0))).sum(-1) / np.maximum(wgt.sum(-1), 1e-12)
+        else:
+            c = np.where(known, _rho(np.where(known, z2, 0.0)), 0.0).sum(-1) / known.sum(-1)   # (k, n, H)
         bad = (self.s[:, trs] > o.rigid_tol_mm).any(axis=-1)              # (n, H)
         bad[trs.T, np.arange(h)[None, :]] = True
         c = np.where(bad[None], _rho(25.0), c)

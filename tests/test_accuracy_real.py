@@ -47,9 +47,10 @@ def _xfail(reason):
     return pytest.mark.xfail(strict=True, reason=reason)
 
 
-_PYCGM_STATIC = _xfail("measured 94.9 % correct, 4.4 % false: LTHI on a thigh-cluster marker rigid with it "
-                       "61 mm away; LHEE on an unlabeled point that keeps the static's heel distances (the "
-                       "file's own LHEE wanders 65-112 mm from LANK, 98 in the static)")
+_PYCGM_STATIC = _xfail("measured 97.4 % correct, 1.8 % false, all of it LHEE: on an unlabeled point (*152) "
+                       "that keeps the static's heel distances and moves with the foot to 2-5 mm, where the "
+                       "file's own LHEE wanders 19 mm in the foot's frame and 65-112 mm from LANK (98 in the "
+                       "static); see test_pycgm_heel_truth_is_not_on_the_foot")
 _PYCGM_BUILTIN = _xfail("measured 64.1 % correct, 33.3 % false: pelvis, thorax and arms right; the head takes "
                         "extra head markers, and both legs are matched shifted by one marker (KNE on TIB, TIB "
                         "on ANK, ANK on a foot-model marker) among 42 extra markers")
@@ -225,12 +226,55 @@ def test_pycgm_extra_leg_markers_take_no_label():
     one should be: the knee, shank, ankle and toe markers of both legs keep their labels (before,
     LKNE, LANK, RKNE, RTIB and RANK were on extra markers in every frame). RHEE keeps its label
     against a second point 3-15 mm from it that jumps away at times, because calibration tracks
-    seen less of the window pay for it. The whole case stays a strict xfail above."""
+    seen less of the window pay for it. LTHI and RTHI keep theirs against the wand's cluster
+    markers rigid with them (*122 61 mm from LTHI took its label in every frame, before the
+    extras' distances to the knee, which slides 5 mm on the thigh and sits 20 mm off the static's
+    place, counted for less than those to the rigid wand). The whole case stays a strict xfail
+    above (LHEE)."""
     sc, _ = run_case("pig", "pycgm_test_static.c3d", "pycgm_test_movement.c3d")
-    legs = [f"{s}{m}" for s in "LR" for m in ("KNE", "TIB", "ANK", "TOE")] + ["RHEE"]
+    legs = [f"{s}{m}" for s in "LR" for m in ("THI", "KNE", "TIB", "ANK", "TOE")] + ["RHEE"]
     wrong = {m: (sc.per_marker_false.get(m, 0), sc.per_marker_missed.get(m, 0)) for m in legs
              if sc.per_marker_false.get(m, 0) or sc.per_marker_missed.get(m, 0) > 2}
     assert not wrong, f"(false, missed) frames per leg marker: {wrong}; {sc}"
+
+
+def test_pycgm_heel_truth_is_not_on_the_foot():
+    """Why the pycgm_test_movement case above still fails: the point the file calls LHEE does not
+    move with the left foot, and the unlabeled point the labeler calls LHEE does. In the frame of
+    five points rigid with each other to 3 mm (LANK, LTOE and three foot-model markers), the
+    file's LHEE wanders: median deviation from its median place 19 mm along one axis (std 22),
+    while that of *152 (present in 232 of the 323 frames, a few samples of other points at its
+    end) is at most 1.7 mm, as LANK's and LTOE's own (1-2.5 mm). *152 is also 243 mm from LTOE as
+    in the static (the file's LHEE: 236), and it is where the labeler puts LHEE. The truth is kept
+    as the file has it: those 1.8 % count as false labels."""
+    from kdlabel.engine.rigid import fit_transform
+
+    trial = read_c3d(shared_path("pycgm_test_movement.c3d"))
+    names = list(trial.names)
+    p = trial.points_mm
+    frame_names = ["LANK", "LTOE", "*127", "*128", "*129"]
+    ref = p[:, [names.index(n) for n in frame_names]]
+    r, t, _, rms = fit_transform(np.broadcast_to(ref[10], ref.shape), ref)
+    assert np.nanmedian(rms) < 5.0, f"foot frame rms {np.nanmedian(rms):.1f} mm"
+
+    def local(name):
+        x = p[:, names.index(name)]
+        return np.einsum("fji,fj->fi", r, x - t)               # R^T (x - t), (n_frames, 3)
+
+    heel, other = local("LHEE"), local("*152")
+    spread_heel = np.nanstd(heel, axis=0).max()
+    dev = np.abs(other - np.nanmedian(other, axis=0))
+    mad_other = np.nanmedian(dev, axis=0).max()
+    assert spread_heel > 12.0, f"the file's LHEE spreads only {spread_heel:.1f} mm in the foot frame"
+    assert mad_other < 4.0, f"*152 spreads {mad_other:.1f} mm (median deviation) in the foot frame"
+    # Labels hidden (the labeler takes only coordinates), columns shuffled; model outputs left out.
+    usable = np.flatnonzero(~trial.is_model_output)
+    perm = np.random.default_rng(0).permutation(usable)
+    res = label_trial(p[:, perm], _template("pig", "pycgm_test_static.c3d"), rate_hz=trial.rate_hz)
+    got = res.assignment[:, builtin_marker_set("pig").index("LHEE")]
+    on = [names[perm[c]] for c in got[got >= 0]]
+    assert len(on) >= 200 and on.count("*152") >= 0.95 * len(on), \
+        f"LHEE labeled in {len(on)} frames, on {sorted(set(on))}"
 
 
 def _custom_model(toml_name, static_name):
