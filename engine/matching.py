@@ -104,6 +104,13 @@ class MatchOptions:
         any one marker per segment allowed absent from the trial, at
         ``absent_penalty`` per bony marker, and keep that labeling when its
         total score is lower by more than ``absent_gain``.
+    poor_score, poor_gain : float
+        The same second search runs when the matching labels every marker but
+        some segment scores over ``poor_score`` (points put in an absent
+        marker's place: a head without RFHD on four points of a head model);
+        its labeling is kept when lower by more than ``poor_gain``. Leaving
+        out a marker that is there saves at most its shape cost
+        (1 / ``shape_weight`` = 20) less ``absent_penalty`` (12): 8.
     elimination_std_mm, elimination_std_factor : float
         A segment's last missing marker, a variable one, is given the one
         unlabeled track rigid with all its labeled markers (propagation by
@@ -234,6 +241,8 @@ class MatchOptions:
     elimination_std_factor: float = 3.0
     absent_penalty: float = 12.0
     absent_gain: float = 30.0
+    poor_score: float = 40.0
+    poor_gain: float = 8.0
     shared_repair_gain: float = 4.0
     sibling_repair_gain: float = 4.0
     fail_penalty: float = 20.0
@@ -1276,7 +1285,13 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     total, state, segs = _solve(mt, template, ms.root.name, state0, 0)
     left_out = template.present & (state[2] < 0)
     log.debug("articulated matching: first pass leaves out %s", [ms.markers[m] for m in np.flatnonzero(left_out)])
-    if opts.absent_pass and left_out.any():
+    # A segment that labels all its markers but fits very badly may have put points in an
+    # absent marker's place: a head without RFHD matched on four points of a head model
+    # rigid with it (cmu_16_07), which fit the template worse than the three head markers
+    # and RFHD left out, but leave no marker out to say so.
+    poor = [sg.name for sg in segs if sg.score > opts.poor_score]
+    log.debug("articulated matching: first pass segments scoring over %.0f: %s", opts.poor_score, poor)
+    if opts.absent_pass and (left_out.any() or poor):
         # A marker found no track (a bony one, or a variable one at the end of a chain of
         # shifted labels): it may be absent from the trial, and then the first pass, which
         # leaves a bony marker out only when nothing else fits, has often put another point
@@ -1294,7 +1309,9 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
             got = _restore_first_pass(template, (total, state, segs), got)
             log.debug("articulated matching: second pass leaves out %s",
                       [ms.markers[m] for m in np.flatnonzero(template.present & (got[1][2] < 0))])
-        if got is not None and _second_pass_wins(mt, template, (total, state), got, opts):
+        # Triggered by a poor segment alone, the second pass wins when cheaper by poor_gain.
+        poor_win = got is not None and not left_out.any() and got[0] < total - opts.poor_gain
+        if got is not None and (poor_win or _second_pass_wins(mt, template, (total, state), got, opts)):
             log.debug("articulated matching: second pass with absent markers %.2f -> %.2f", total, got[0])
             total, state, segs = got
             # The repairs below re-solve limbs: as the second pass did (else a limb without

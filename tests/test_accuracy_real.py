@@ -152,6 +152,7 @@ ABSENT_CASES = [
     ("cmu_16_07.c3d", "LKNE"),
     ("cmu_07_01.c3d", "RWRA"),           # 95.0 % / 5.0 % before: RWRB and RFIN swapped
     ("cmu_07_12.c3d", "RWRA"),           # 95.0 % / 5.0 % before: the same
+    ("cmu_16_07.c3d", "RFHD"),           # 92.4 % / 10.0 % before: the head on 4 head-model points
 ]
 
 
@@ -187,7 +188,11 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     Without RWRA, the forearm took the finger point for RWRB and the hand, left with the wrist
     point, called it RFIN: a hand with two of its markers now pays when their order away from
     the forearm's own markers is the template's reversed, and a forearm leaving a bony marker
-    out tries one more hypothesis with its hand."""
+    out tries one more hypothesis with its hand. Without RFHD on cmu_16_07, whose file carries
+    17 points of a head model rigid with the head markers, the first pass found four of them in
+    the template's head shape (head score 47.7, nothing left out, so no second pass), against
+    27.7 for the three head markers with RFHD left out: a segment scoring over
+    MatchOptions.poor_score now starts the second pass too."""
     sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg
