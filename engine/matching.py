@@ -156,6 +156,13 @@ class MatchOptions:
         Hypotheses (best by a frame-free prefilter) that get the full per-frame
         scoring (for the root, with the whole-body fit, which the prefilter
         cannot anticipate).
+    full_score_root_pattern : int
+        In the second pass (markers allowed absent), the root hypotheses of
+        every pattern of absent markers that get the full scoring too, best by
+        the prefilter. cmu_16_07 without LFWT, built-in template: the three
+        pelvis markers ranked past the 50th hypothesis with LFWT absent, so
+        the whole-body fit, which fits them far better (0.48 against 1.7 for
+        the forearm and hand chosen), never saw them (25 before).
     n_twists, kd_sets : int
         Twists of the local k-d tree about the orientation vector; point sets
         (best first) whose k-d tree correspondences are added.
@@ -251,6 +258,7 @@ class MatchOptions:
     max_hypotheses_root: int = 40000
     full_score: int = 40
     full_score_root: int = 200
+    full_score_root_pattern: int = 100
     n_twists: int = 8
     kd_sets: int = 1
     branch: int = 2
@@ -1182,7 +1190,7 @@ class _Matcher:
             per = {}
             for it in pre:
                 lst = per.setdefault(it[2], [])
-                if len(lst) < o.full_score_root // 8:
+                if len(lst) < o.full_score_root_pattern:
                     lst.append(it)
                     if id(it) not in seen:
                         keep.append(it)
