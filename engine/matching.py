@@ -160,9 +160,10 @@ class MatchOptions:
         In the second pass (markers allowed absent), the root hypotheses of
         every pattern of absent markers that get the full scoring too, best by
         the prefilter. cmu_16_07 without LFWT, built-in template: the three
-        pelvis markers ranked past the 50th hypothesis with LFWT absent, so
-        the whole-body fit, which fits them far better (0.48 against 1.7 for
-        the forearm and hand chosen), never saw them (25 before).
+        pelvis markers ranked past the 100th hypothesis with LFWT absent on
+        some fragmentations, so the whole-body fit, which fits them far
+        better (0.48-0.55 against 1.7 for the forearm and hand chosen),
+        never saw them (25 before).
     n_twists, kd_sets : int
         Twists of the local k-d tree about the orientation vector; point sets
         (best first) whose k-d tree correspondences are added.
@@ -258,7 +259,7 @@ class MatchOptions:
     max_hypotheses_root: int = 40000
     full_score: int = 40
     full_score_root: int = 200
-    full_score_root_pattern: int = 100
+    full_score_root_pattern: int = 200
     n_twists: int = 8
     kd_sets: int = 1
     branch: int = 2

@@ -198,6 +198,29 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     assert sc.false == 0.0, msg
     assert sc.correct >= 0.97, msg
 
+BUILTIN_ABSENT_CASES = [
+    ("cmu_16_07.c3d", "LFWT"),           # 2.5 % / 55 % before: the pelvis on the left forearm and hand
+    ("cmu_16_07.c3d", "RFHD"),           # 94.9 % / 7.5 % before: the head on head-model points
+    ("cmu_07_01.c3d", "LFWT"),
+    ("cmu_07_12.c3d", "LFWT"),
+]
+
+
+@pytest.mark.parametrize("trial_name, absent", BUILTIN_ABSENT_CASES,
+                         ids=[f"{t}-{m}" for t, m in BUILTIN_ABSENT_CASES])
+def test_real_trial_missing_a_marker_builtin_template(trial_name, absent):
+    """The same with the built-in template (the project's own synthetic subject). Without LFWT
+    on cmu_16_07 the three pelvis markers fit the whole body far better than the forearm and
+    hand the root search ranked first (whole-body cost 0.48-0.55 against 1.7), but ranked past
+    the 100th root hypothesis with LFWT absent, and only 25 per pattern of absent markers got
+    the whole-body fit: now 200 (MatchOptions.full_score_root_pattern). Still wrong with this
+    template: LFWT on cmu_06_01_probable (the whole body), C7 on cmu_07_01 and cmu_16_07."""
+    sc, _ = run_case("cmu41", "builtin", trial_name, absent=(absent,))
+    msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
+    assert sc.false == 0.0, msg
+    assert sc.correct >= 0.97, msg
+
+
 def test_elimination_needs_a_track_as_steady_as_the_segment():
     """Without LKNE on cmu_06_01_probable, the shank {LSHN, LANK} (its knee absent) was left
     with LSHN missing and one unlabeled track within the matching's rigid tolerance (30 mm) of
