@@ -172,6 +172,13 @@ class MatchOptions:
         root and its children; deeper segments).
     branch_gap : float
         Only alternatives scoring within this of the segment's best are tried.
+    body_gap : float
+        The root hypothesis the whole body fits best (lowest whole-body cost)
+        among those scoring within this of the root's best is tried with its
+        subtree too. cmu_06_01_probable without LFWT, built-in template: its
+        three pelvis markers scored 9.8 above four points of the shoulders and
+        head (whole-body cost 0.65 against 1.9-2.0): past 8, the gap of the
+        other alternatives, the whole body was labeled wrong.
     branch_close, branch_max : float, int
         Alternatives within *branch_close* of the best are tried too (up to
         *branch_max* in all): when the segment cannot tell them apart, its
@@ -265,6 +272,7 @@ class MatchOptions:
     branch: int = 2
     branch_trunk: int = 3
     branch_gap: float = 8.0
+    body_gap: float = 12.0
     branch_close: float = 1.0
     branch_max: int = 4
     cache_results: int = 12
@@ -1033,7 +1041,7 @@ class _Matcher:
         if root and scored:
             # The root hypothesis within the gap that the rest of the body fits best is kept
             # among the results, however far down (see _solve).
-            near = [z for z in scored if z[0] <= scored[0][0] + o.branch_gap and np.isfinite(z[3])]
+            near = [z for z in scored if z[0] <= scored[0][0] + o.body_gap and np.isfinite(z[3])]
             if near:
                 total, shp, h, body = min(near, key=lambda z: z[3])
                 lab = {int(midx[i]): int(j) for i, j in h.items() if j >= 0}
@@ -1476,7 +1484,7 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
         # subject's proportions, against a forearm and hand that fit them a little better):
         # the hypothesis within the gap that the rest of the body fits best is tried too.
         s0 = results[0].score
-        near = [r for r in every if r.score <= s0 + mt.o.branch_gap and np.isfinite(r.body_cost)]
+        near = [r for r in every if r.score <= s0 + mt.o.body_gap and np.isfinite(r.body_cost)]
         if near:
             by_body = min(near, key=lambda r: r.body_cost)
             if all(by_body.tracks != r.tracks for r in results):

@@ -203,6 +203,7 @@ BUILTIN_ABSENT_CASES = [
     ("cmu_16_07.c3d", "RFHD"),           # 94.9 % / 7.5 % before: the head on head-model points
     ("cmu_07_01.c3d", "LFWT"),
     ("cmu_07_12.c3d", "LFWT"),
+    ("cmu_06_01_probable.c3d", "LFWT"),  # 2.5 % / 72 % before: the pelvis on shoulders and head
 ]
 
 
@@ -213,8 +214,11 @@ def test_real_trial_missing_a_marker_builtin_template(trial_name, absent):
     on cmu_16_07 the three pelvis markers fit the whole body far better than the forearm and
     hand the root search ranked first (whole-body cost 0.48-0.55 against 1.7), but ranked past
     the 100th root hypothesis with LFWT absent, and only 25 per pattern of absent markers got
-    the whole-body fit: now 200 (MatchOptions.full_score_root_pattern). Still wrong with this
-    template: LFWT on cmu_06_01_probable (the whole body), C7 on cmu_07_01 and cmu_16_07."""
+    the whole-body fit: now 200 (MatchOptions.full_score_root_pattern). On cmu_06_01_probable
+    they scored 9.8 above four points of the shoulders and head (whole-body cost 0.65 against
+    1.9-2.0), past the gap within which the hypothesis the whole body fits best is tried: now 12
+    (MatchOptions.body_gap, 8 before). Still wrong with this template: C7 on cmu_07_01 and
+    cmu_16_07."""
     sc, _ = run_case("cmu41", "builtin", trial_name, absent=(absent,))
     msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.false == 0.0, msg
