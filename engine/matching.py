@@ -108,9 +108,10 @@ class MatchOptions:
         The same second search runs when the matching labels every marker but
         some segment scores over ``poor_score`` (points put in an absent
         marker's place: a head without RFHD on four points of a head model);
-        its labeling is kept when lower by more than ``poor_gain``. Leaving
-        out a marker that is there saves at most its shape cost
-        (1 / ``shape_weight`` = 20) less ``absent_penalty`` (12): 8.
+        its labeling is kept when lower by more than ``poor_gain``, a margin
+        against a second pass that only drops markers that are there but fit
+        the template poorly (a label dropped that way where both passes label
+        the segment alike otherwise comes back: see ``_restore_first_pass``).
     elimination_std_mm, elimination_std_factor : float
         A segment's last missing marker, a variable one, is given the one
         unlabeled track rigid with all its labeled markers (propagation by
