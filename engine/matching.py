@@ -199,8 +199,7 @@ class MatchOptions:
         distances (absolute, scaled, plus relative to the distance).
     extra_std_mm : float
         An extra's distance to a hypothesis track counts by how rigid the pair
-        is in the trial: weight ``1 / (1 + (std / extra_std_mm)**2)`` (0: all
-        alike). A wand's cluster markers move with each other to 1 mm, a knee
+        is in the trial: weight ``1 / (1 + (std / extra_std_mm)**2)``. A wand's cluster markers move with each other to 1 mm, a knee
         marker slides on the thigh by 5 mm and sits 20 mm off the static's
         place in a walk: the cluster's distances tell which point is the wand
         marker, the knee's do not (pycgm_test_movement's LTHI and the wand
@@ -580,12 +579,11 @@ class _Matcher:
         sd = o.extra_abs_mm * scale + o.extra_rel * scale * dt            # (k, a)
         z2 = np.minimum(((m[None] - scale * dt[:, None, None, :]) / sd[:, None, None, :]) ** 2, 25.0)
         known = ~np.isnan(dt)[:, None, None, :]
+        wgt = known.astype(float)
         if o.extra_std_mm > 0:
-            # (1, n, H, a): weight of each distance by the pair's std in the trial
-            wgt = known / (1.0 + (np.minimum(self.s[:, trs], 1e3) / o.extra_std_mm) ** 2)[None]
-            c = (wgt * _rho(np.where(known, z2, 0.0))).sum(-1) / np.maximum(wgt.sum(-1), 1e-12)
-        else:
-            c = np.where(known, _rho(np.where(known, z2, 0.0)), 0.0).sum(-1) / known.sum(-1)   # (k, n, H)
+            # (k, n, H, a): each distance weighted by the pair's std in the trial
+            wgt = wgt / (1.0 + (np.minimum(self.s[:, trs], 1e3) / o.extra_std_mm) ** 2)[None]
+        c = (wgt * _rho(np.where(known, z2, 0.0))).sum(-1) / np.maximum(wgt.sum(-1), 1e-12)  # (k, n, H)
         bad = (self.s[:, trs] > o.rigid_tol_mm).any(axis=-1)              # (n, H)
         bad[trs.T, np.arange(h)[None, :]] = True
         c = np.where(bad[None], _rho(25.0), c)

@@ -126,7 +126,7 @@ def test_recorded_real_trial_builtin_template(marker_set, template_source, trial
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 35 of the 40 cases (11 before the
+# Measured over 10 markers x 4 CMU trials: no false label in 33 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -156,8 +156,30 @@ ABSENT_CASES = [
 ]
 
 
-@pytest.mark.parametrize("trial_name, absent", ABSENT_CASES, ids=[f"{t}-{m}" for t, m in ABSENT_CASES])
-def test_real_trial_missing_a_marker_entirely(trial_name, absent):
+# The same with the built-in template (the project's own synthetic subject). Without LFWT on
+# cmu_16_07 the three pelvis markers fit the whole body far better than the forearm and hand the
+# root search ranked first (whole-body cost 0.48-0.55 against 1.7), but ranked past the 100th
+# root hypothesis with LFWT absent, and only 25 per pattern of absent markers got the whole-body
+# fit: now 200 (MatchOptions.full_score_root_pattern). On cmu_06_01_probable they scored 9.8
+# above four points of the shoulders and head (whole-body cost 0.65 against 1.9-2.0), past the
+# gap within which the hypothesis the whole body fits best is tried: now 12 (MatchOptions.body_gap,
+# 8 before). Still wrong with this template: C7 on cmu_07_01 and cmu_16_07.
+BUILTIN_ABSENT_CASES = [
+    ("cmu_16_07.c3d", "LFWT"),           # 2.5 % / 55 % before: the pelvis on the left forearm and hand
+    ("cmu_16_07.c3d", "RFHD"),           # 94.9 % / 7.5 % before: the head on head-model points
+    ("cmu_07_01.c3d", "LFWT"),
+    ("cmu_07_12.c3d", "LFWT"),
+    ("cmu_06_01_probable.c3d", "LFWT"),  # 2.5 % / 72 % before: the pelvis on shoulders and head
+]
+
+_ALL_ABSENT_CASES = ([("cmu_02_05.c3d", t, m) for t, m in ABSENT_CASES]
+                     + [("builtin", t, m) for t, m in BUILTIN_ABSENT_CASES])
+
+
+@pytest.mark.parametrize("template_source, trial_name, absent", _ALL_ABSENT_CASES,
+                         ids=[f"{t}-{m}" + ("-builtin" if s == "builtin" else "")
+                              for s, t, m in _ALL_ABSENT_CASES])
+def test_real_trial_missing_a_marker_entirely(template_source, trial_name, absent):
     """A marker absent from a whole real trial takes no other point, and the marker whose
     point it would take keeps its own label. Before, the pelvis without RBWT was given T10's
     track by elimination (the one unlabeled track rigid with the other pelvis markers, which
@@ -193,37 +215,11 @@ def test_real_trial_missing_a_marker_entirely(trial_name, absent):
     the template's head shape (head score 47.7, nothing left out, so no second pass), against
     27.7 for the three head markers with RFHD left out: a segment scoring over
     MatchOptions.poor_score now starts the second pass too."""
-    sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, absent=(absent,))
-    msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
+    sc, _ = run_case("cmu41", template_source, trial_name, absent=(absent,))
+    msg = (f"{trial_name} without {absent}, template {template_source}: {sc}; false "
+           f"{sc.per_marker_false}; missed {sc.per_marker_missed}")
     assert sc.false == 0.0, msg
     assert sc.correct >= 0.97, msg
-
-BUILTIN_ABSENT_CASES = [
-    ("cmu_16_07.c3d", "LFWT"),           # 2.5 % / 55 % before: the pelvis on the left forearm and hand
-    ("cmu_16_07.c3d", "RFHD"),           # 94.9 % / 7.5 % before: the head on head-model points
-    ("cmu_07_01.c3d", "LFWT"),
-    ("cmu_07_12.c3d", "LFWT"),
-    ("cmu_06_01_probable.c3d", "LFWT"),  # 2.5 % / 72 % before: the pelvis on shoulders and head
-]
-
-
-@pytest.mark.parametrize("trial_name, absent", BUILTIN_ABSENT_CASES,
-                         ids=[f"{t}-{m}" for t, m in BUILTIN_ABSENT_CASES])
-def test_real_trial_missing_a_marker_builtin_template(trial_name, absent):
-    """The same with the built-in template (the project's own synthetic subject). Without LFWT
-    on cmu_16_07 the three pelvis markers fit the whole body far better than the forearm and
-    hand the root search ranked first (whole-body cost 0.48-0.55 against 1.7), but ranked past
-    the 100th root hypothesis with LFWT absent, and only 25 per pattern of absent markers got
-    the whole-body fit: now 200 (MatchOptions.full_score_root_pattern). On cmu_06_01_probable
-    they scored 9.8 above four points of the shoulders and head (whole-body cost 0.65 against
-    1.9-2.0), past the gap within which the hypothesis the whole body fits best is tried: now 12
-    (MatchOptions.body_gap, 8 before). Still wrong with this template: C7 on cmu_07_01 and
-    cmu_16_07."""
-    sc, _ = run_case("cmu41", "builtin", trial_name, absent=(absent,))
-    msg = f"{trial_name} without {absent}: {sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
-    assert sc.false == 0.0, msg
-    assert sc.correct >= 0.97, msg
-
 
 def test_elimination_needs_a_track_as_steady_as_the_segment():
     """Without LKNE on cmu_06_01_probable, the shank {LSHN, LANK} (its knee absent) was left
