@@ -52,6 +52,7 @@ __all__ = [
     "C3DError",
     "C3DReadError",
     "C3DTrial",
+    "model_output_parameters",
     "read_c3d",
     "write_c3d",
     "write_new_c3d",
@@ -78,7 +79,8 @@ UNIT_SCALE_TO_MM: dict[str, float] = {
     "metres": 1000.0,
 }
 
-#: ``POINT`` parameters that declare model outputs (not markers).
+#: ``POINT`` parameters that declare model outputs (not markers). A file may
+#: declare more in ``POINT:TYPE_GROUPS`` (see :func:`model_output_parameters`).
 MODEL_OUTPUT_PARAMETERS: tuple[str, ...] = (
     "ANGLES",
     "FORCES",
@@ -86,7 +88,11 @@ MODEL_OUTPUT_PARAMETERS: tuple[str, ...] = (
     "POWERS",
     "SCALARS",
     "REACTIONS",
+    "MODELED_MARKERS",
 )
+
+#: ``POINT:TYPE_GROUPS`` entries that name the file's markers, not model outputs.
+_MARKER_GROUPS = frozenset({"LABELS", "MARKERS", "DESCRIPTIONS"})
 
 #: When ``POINT:UNITS`` is empty or unknown, a robust coordinate spread
 #: (largest per-axis 1st-99th percentile range) below this value means the
@@ -141,8 +147,10 @@ class C3DTrial:
         if none, so that ``prefixes[i] + names[i] == labels[i]``.
     is_model_output : ndarray of shape (n_points,), bool
         True for points whose name is declared in ``POINT:ANGLES``,
-        ``FORCES``, ``MOMENTS``, ``POWERS``, ``SCALARS`` or ``REACTIONS``
-        (compared after stripping subject prefixes on both sides).
+        ``FORCES``, ``MOMENTS``, ``POWERS``, ``SCALARS``, ``REACTIONS``,
+        ``MODELED_MARKERS`` or a group the file names in
+        ``POINT:TYPE_GROUPS`` (compared after stripping subject prefixes on
+        both sides; see :func:`model_output_parameters`).
     rate_hz : float
         Point frame rate (``POINT:RATE``, else the header rate).
     first_frame : int
@@ -308,9 +316,8 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
     prefixes, names = _split_prefixes(labels)
 
     declared: set[str] = set()
-    for key in MODEL_OUTPUT_PARAMETERS:
-        if key in point_params:
-            declared.update(_split_prefixes(_strings(point_params[key]))[1])
+    for key in model_output_parameters(point_params):
+        declared.update(_split_prefixes(_strings(point_params[key]))[1])
     declared.discard("")
     is_model_output = np.fromiter(
         (name in declared for name in names), dtype=bool, count=n_points
@@ -395,6 +402,27 @@ def _first_float(param: dict | None) -> float | None:
         return float(value[0])
     except (TypeError, ValueError):
         return None
+
+
+def model_output_parameters(point_params) -> set[str]:
+    """Names of the ``POINT`` parameters that declare model outputs in one file.
+
+    :data:`MODEL_OUTPUT_PARAMETERS`, and the groups a Vicon export lists in
+    ``POINT:TYPE_GROUPS``: pairs of (parameter name, type name), such as
+    ``['ANGLES', 'ANGLE', 'MODELED_MARKERS', 'MODELED_MARKER']`` (a
+    modeled marker is a virtual point such as ``CentreOfMass``).
+
+    Parameters
+    ----------
+    point_params : mapping or iterable of str
+        The file's ``POINT`` parameter names (ezc3d's dict, or its keys).
+    """
+    names = set(point_params)
+    out = set(MODEL_OUTPUT_PARAMETERS)
+    if "TYPE_GROUPS" in names and isinstance(point_params, dict):
+        groups = _strings(point_params["TYPE_GROUPS"])[0::2]
+        out.update(g.upper() for g in groups if g and g.upper() not in _MARKER_GROUPS)
+    return {k for k in out if k in names}
 
 
 def _up_axis(point_params: dict) -> str | None:
@@ -658,7 +686,8 @@ def write_c3d(
     coordinates round-trip to float32 precision. ``POINT:LABELS*`` and
     ``DESCRIPTIONS*`` are rewritten (stale ``LABELS2`` ... removed),
     ``POINT:USED`` and ``FRAMES`` updated. ``POINT:ANGLES``, ``FORCES``,
-    ``MOMENTS``, ``POWERS``, ``SCALARS`` and ``REACTIONS`` are filtered:
+    ``MOMENTS``, ``POWERS``, ``SCALARS``, ``REACTIONS``, ``MODELED_MARKERS``
+    and the groups named in ``POINT:TYPE_GROUPS`` are filtered:
     entries whose name (prefix-insensitive) is no longer a written label are
     dropped, and a parameter left empty is removed. Camera masks are written
     as zero. Header events are not kept (the ``EVENT`` group is).
@@ -699,6 +728,7 @@ def write_c3d(
     rotations = src["data"]["rotations"] if "rotations" in src["data"] else None
     if rotations is not None and (rotations.ndim != 4 or rotations.shape[2] == 0):
         rotations = None
+    outputs = model_output_parameters(src["parameters"]["POINT"])
     try:
         for group in src_swig.parameters().groups():
             gname = group.name()
@@ -710,7 +740,7 @@ def write_c3d(
                 if gname == "POINT":
                     if _POINT_SKIP.match(pname):
                         continue
-                    if pname in MODEL_OUTPUT_PARAMETERS:
+                    if pname in outputs:
                         kept = [
                             v for v in param.valuesAsString()
                             if v.strip().rpartition(":")[2] in written_names

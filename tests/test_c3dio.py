@@ -17,12 +17,13 @@ from kdlabel.replay.c3dio import (
     C3DError,
     C3DReadError,
     C3DTrial,
+    model_output_parameters,
     read_c3d,
     write_c3d,
     write_new_c3d,
 )
 
-MODEL_KEYS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS")
+MODEL_KEYS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS", "MODELED_MARKERS")
 
 
 def _ezc3d_labels(c3d, group="POINT", name="LABELS"):
@@ -153,6 +154,41 @@ def test_pig_model_outputs_and_analogs(pig_motion, shared_file):
     assert t.analogs.shape == (38, 3150)
     np.testing.assert_array_equal(t.analogs, ez["data"]["analogs"][0])
     assert np.abs(t.analogs).max() > 0
+
+
+def test_pycgm_modeled_markers_are_model_outputs(shared_file, tmp_path):
+    """pycgm_test_movement declares CentreOfMass and CentreOfMassFloor in
+    POINT:MODELED_MARKERS (listed in POINT:TYPE_GROUPS): virtual points, not
+    markers. Unflagged, the labeler put LANK on CentreOfMass with the built-in
+    template. A write that drops one of them filters the declaration."""
+    src = read_c3d(shared_file("pycgm_test_movement.c3d"))
+    flagged = {n for n, m in zip(src.names, src.is_model_output) if m}
+    assert {"CentreOfMass", "CentreOfMassFloor"} <= flagged
+    assert "LHipAngles" in flagged
+    for marker in ("LFHD", "LANK", "RHEE", "*115", "PELO"):
+        assert marker not in flagged
+    keep = [i for i, n in enumerate(src.names)
+            if not src.is_model_output[i] or n == "CentreOfMass"]
+    labels = [src.labels[i] for i in keep]
+    out = tmp_path / "pycgm.c3d"
+    write_c3d(out, source=src, labels=labels, raw_points=src.raw_points[:, keep])
+    back = read_c3d(out)
+    params = back._c3d["parameters"]["POINT"]
+    assert [v.strip() for v in params["MODELED_MARKERS"]["value"]] == ["CentreOfMass"]
+    np.testing.assert_array_equal(back.is_model_output, src.is_model_output[keep])
+
+
+def test_model_output_parameters_from_type_groups():
+    params = {
+        "LABELS": {"value": ["A"]},
+        "ANGLES": {"value": ["LHipAngles"]},
+        "BONES": {"value": ["PELO"]},
+        "TYPE_GROUPS": {"value": ["ANGLES", "ANGLE", "BONES", "BONE", "LABELS",
+                                  "MARKER", "MISSING", "X"]},
+    }
+    # Declared groups that exist; LABELS names markers; MISSING is not a parameter.
+    assert model_output_parameters(params) == {"ANGLES", "BONES"}
+    assert model_output_parameters({"LABELS": {"value": []}}) == set()
 
 
 def test_units_empty_guessed_mm(shared_file):
