@@ -204,6 +204,13 @@ class MatchOptions:
         place in a walk: the cluster's distances tell which point is the wand
         marker, the knee's do not (pycgm_test_movement's LTHI and the wand
         cluster marker 61 mm from it). 0 gives every distance the same weight.
+    extra_rigid_mm : float
+        A track explains an extra only when it is rigid with every track of
+        the hypothesis to this std: down-weighted, a distance far off would
+        otherwise count for nothing. pycgm_test_movement: LTHI with the right
+        knee's RKNE scored better than with LKNE, the right shank's cluster
+        markers (rigid with RKNE, 14-29 mm std to LTHI) standing in for the
+        thigh's extras at their knee distances.
     best_first : bool
         Enumerate a segment's assignments best placement first (up to
         *max_hypotheses*), not depth first.
@@ -288,6 +295,7 @@ class MatchOptions:
     extra_abs_mm: float = 8.0
     extra_rel: float = 0.05
     extra_std_mm: float = 3.0
+    extra_rigid_mm: float = 15.0
     use_kdtree: bool = True
 
 
@@ -584,7 +592,7 @@ class _Matcher:
             # (k, n, H, a): each distance weighted by the pair's std in the trial
             wgt = wgt / (1.0 + (np.minimum(self.s[:, trs], 1e3) / o.extra_std_mm) ** 2)[None]
         c = (wgt * _rho(np.where(known, z2, 0.0))).sum(-1) / np.maximum(wgt.sum(-1), 1e-12)  # (k, n, H)
-        bad = (self.s[:, trs] > o.rigid_tol_mm).any(axis=-1)              # (n, H)
+        bad = (self.s[:, trs] > o.extra_rigid_mm).any(axis=-1)            # (n, H)
         bad[trs.T, np.arange(h)[None, :]] = True
         c = np.where(bad[None], _rho(25.0), c)
         return o.extra_weight * c.min(axis=1).sum(axis=0)

@@ -247,7 +247,8 @@ def test_model_build_keeps_extra_markers_not_model_points():
     assert all(len(sm.extras_dist_mm) == 0 for sm in belt.segments.values())
 
 
-def test_pycgm_extra_leg_markers_take_no_label():
+@pytest.mark.parametrize("fragmented", [True, False], ids=["fragmented", "recorded"])
+def test_pycgm_extra_leg_markers_take_no_label(fragmented):
     """pycgm_test_movement has 42 extra markers (medial knee and ankle, thigh and shank clusters, a
     foot model) that its static trial has too, unlabeled. The static's template records them as
     extras of their segments, and the matching prefers the labeling that leaves a point where each
@@ -257,9 +258,13 @@ def test_pycgm_extra_leg_markers_take_no_label():
     seen less of the window pay for it. LTHI and RTHI keep theirs against the wand's cluster
     markers rigid with them (*122 61 mm from LTHI took its label in every frame, before the
     extras' distances to the knee, which slides 5 mm on the thigh and sits 20 mm off the static's
-    place, counted for less than those to the rigid wand). The whole case stays a strict xfail
-    above (LHEE)."""
-    sc, _ = run_case("pig", "pycgm_test_static.c3d", "pycgm_test_movement.c3d")
+    place, counted for less than those to the rigid wand). That was a tie (0.03 in the thigh's
+    score; as recorded, and fragmented once its computed femur axes were all flagged, *122 won
+    again): LTHI with the right knee's RKNE scored best, the right shank's cluster markers, rigid
+    with RKNE and 14-29 mm std to LTHI, standing in for the thigh's extras. A track now explains
+    an extra only when rigid with every hypothesis track to MatchOptions.extra_rigid_mm (15 mm;
+    30 before): margin 0.48. The whole case stays a strict xfail above (LHEE)."""
+    sc, _ = run_case("pig", "pycgm_test_static.c3d", "pycgm_test_movement.c3d", fragmented=fragmented)
     legs = [f"{s}{m}" for s in "LR" for m in ("THI", "KNE", "TIB", "ANK", "TOE")] + ["RHEE"]
     wrong = {m: (sc.per_marker_false.get(m, 0), sc.per_marker_missed.get(m, 0)) for m in legs
              if sc.per_marker_false.get(m, 0) or sc.per_marker_missed.get(m, 0) > 2}
