@@ -371,14 +371,15 @@ def tracks_points(points_mm: np.ndarray, frags: Fragments, track: np.ndarray) ->
 
 
 def _near_equal_groups(count, mean_d, need, *, max_mean_mm=800.0, link_mm=3.0, min_mean_mm=20.0,
-                       max_size=12):
+                       max_size=12, tight_mm=0.05):
     """Candidate groups of computed_tracks' axes test, every common point at once.
 
     For each track o (the common point), its candidates are the tracks seen with it in at
     least ``need`` sampled frames at a mean distance under max_mean_mm (count, mean_d: (n,
     n); mean_d inf where never seen together).  Sorted by mean distance, runs of at least
     three neighbours linked by means under link_mm apart (and over min_mean_mm) are the
-    groups; a long run (over max_size) is surface points, not axes.  A group needs a member
+    groups; a long run (over max_size) is surface points, not axes, but runs linked by
+    under tight_mm inside it are groups (axes among markers at similar distances).  A group needs a member
     that shares sampled frames with two others (fragments of one marker, one after the
     other, never do).
 
@@ -401,6 +402,24 @@ def _near_equal_groups(count, mean_d, need, *, max_mean_mm=800.0, link_mm=3.0, m
     r0, a = np.nonzero(edge == 1)
     _, b = np.nonzero(edge == -1)
     size = b - a + 1
+    long_ = np.flatnonzero(size > max_size)
+    if long_.size:
+        # A run too long for axes at link_mm may hide a group at one exact distance among
+        # markers at nearly the same distance (a femur's axis ends, 433 mm from its origin,
+        # among the dozens of points 400-450 mm from a knee): runs linked at tight_mm
+        # inside it are groups too.
+        extra = []
+        for g in long_.tolist():
+            v = ms_[r0[g], a[g]:a[g] + size[g]]
+            tight = np.diff(v) < tight_mm
+            e2 = np.diff(np.concatenate([[False], tight, [False]]).astype(np.int8))
+            sa, sb = np.flatnonzero(e2 == 1), np.flatnonzero(e2 == -1)
+            extra += [(r0[g], a[g] + x, y - x + 1) for x, y in zip(sa.tolist(), sb.tolist())]
+        if extra:
+            er0, ea, esz = (np.array(z, dtype=np.intp) for z in zip(*extra))
+            r0, a, size = np.concatenate([r0, er0]), np.concatenate([a, ea]), np.concatenate([size, esz])
+            by_row = np.argsort(r0, kind="stable")
+            r0, a, size = r0[by_row], a[by_row], size[by_row]
     ok = (size >= 3) & (size <= max_size)
     r0, a, size = r0[ok], a[ok], size[ok]
     if r0.size == 0:

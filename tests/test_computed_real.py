@@ -83,3 +83,21 @@ def test_model_points_of_static_trials_still_found(name):
     ms = builtin_marker_set("pig")
     markers = truth_markers([trial.names[i] for i in keep], ms) >= 0
     assert not (got & markers).any()
+
+
+def test_pycgm_movement_every_segment_point_found():
+    """pycgm_test_movement: 19 segments' origins and axis ends (``PELO``, ``RFEA`` ...: 76 points),
+    none of the 39 markers nor the 42 unlabeled extra markers (``*115`` ...). The right femur's
+    axis ends lie 433 mm from its origin (their distance scaled from frame to frame, +-6 mm),
+    among dozens of points 400-450 mm from it: the run of mean distances linked at 3 mm was too
+    long to be axes and RFEA and RFEL were kept as markers (a tighter run inside it finds them)."""
+    trial = read_c3d(shared_path("pycgm_test_movement.c3d"))
+    keep = np.flatnonzero(~trial.is_model_output)
+    names = [trial.names[i] for i in keep]
+    got = computed_tracks(trial.points_mm[:, keep], std_mm=0.04, max_samples=300, min_count=25)
+    flagged = {n for n, g in zip(names, got) if g}
+    segments = ["PEL", "HED", "TRX", *(s + g for s in "LR" for g in ("FE", "TI", "FO", "TO", "CL", "HU", "RA", "HN"))]
+    segment_points = {g + a for g in segments for a in "OALP"}
+    assert segment_points <= set(names)
+    assert segment_points <= flagged, f"not flagged: {sorted(segment_points - flagged)}"
+    assert flagged == segment_points, f"markers flagged: {sorted(flagged - segment_points)}"
