@@ -184,6 +184,13 @@ class MatchOptions:
         Alternatives within *branch_close* of the best are tried too (up to
         *branch_max* in all): when the segment cannot tell them apart, its
         children decide.
+    branch_close_weak, branch_max_weak : float, int
+        The same for a segment none of whose markers shared with its parent is
+        labeled (a shank below a thigh without its knee marker: a shank
+        shifted down by one marker, SHN on the ankle and the ankle on the
+        heel, fits as well). cmu_07_12 without LKNE: the right shank
+        scored 2.3 above the best (15th), the foot below it 2.8 below, 1.3
+        less in all.
     scale_prior_rel, scale_prior_weight : float
         Soft prior tying the root's scale to the point cloud's size.
     mirror_weight, mirror_rel, mirror_check : float
@@ -281,6 +288,8 @@ class MatchOptions:
     branch_gap: float = 8.0
     body_gap: float = 12.0
     branch_close: float = 1.0
+    branch_close_weak: float = 3.0
+    branch_max_weak: int = 16
     branch_max: int = 4
     cache_results: int = 12
     scale_step: float = 0.005
@@ -319,6 +328,10 @@ class SegmentMatch:
         No hypothesis fitted: only the markers the parent labeled (``fail_penalty``).
     body_cost : float
         Root hypotheses: the whole-body fit's part of the score (NaN for other segments).
+    weak_context : bool
+        None of the markers the segment shares with its parent was labeled (the
+        parent left them out), so nothing ties it to its place in the chain and its
+        children decide more (see :attr:`MatchOptions.branch_close_weak`).
     """
 
     name: str
@@ -329,6 +342,7 @@ class SegmentMatch:
     n_hypotheses: int = 0
     failed: bool = False
     body_cost: float = np.nan
+    weak_context: bool = False
 
 
 @dataclass
@@ -940,6 +954,10 @@ class _Matcher:
         ctx = self.segment_frames(sm.context, marker_track, scale) if (sm.context and not root) else None
         ctx_name = sm.context
         place_model = sm
+        # Unanchored: none of the markers shared with the parent is labeled (the parent left
+        # them out), so nothing ties this segment to its place in the chain.
+        weak = (o.branch_max_weak > 0 and not root and not anchors
+                and bool(self.ms.segment(seg_name).shared))
         if ctx is None and not root:
             # The context segment is not (fully) labeled: fall back to the root frame and the
             # whole-body placements, so that an unanchored segment cannot land anywhere.
@@ -1042,8 +1060,8 @@ class _Matcher:
             seen.append(lab)
             results.append(SegmentMatch(name=seg_name, tracks=lab, score=float(total),
                                         shape_residual=float(shp), n_hypotheses=len(scored),
-                                        body_cost=float(body)))
-            if len(results) > (n_results or max(o.branch, o.branch_trunk)):
+                                        body_cost=float(body), weak_context=weak))
+            if len(results) > max(n_results or max(o.branch, o.branch_trunk), o.branch_max_weak if weak else 0):
                 break
         if root and scored:
             # The root hypothesis within the gap that the rest of the body fits best is kept
@@ -1471,8 +1489,11 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
             # in the children's order (a finger point taken for the wrist marker of a forearm
             # without its other wrist marker; see MatchOptions.order_penalty).
             branch += 1
-        results = [r for k, r in enumerate(results[:max(branch, mt.o.branch_max)])
-                   if (k < branch and r.score <= s0 + mt.o.branch_gap) or r.score <= s0 + mt.o.branch_close]
+        close, n_max = mt.o.branch_close, mt.o.branch_max
+        if results[0].weak_context:
+            close, n_max = max(close, mt.o.branch_close_weak), max(n_max, mt.o.branch_max_weak)
+        results = [r for k, r in enumerate(results[:max(branch, n_max)])
+                   if (k < branch and r.score <= s0 + mt.o.branch_gap) or r.score <= s0 + close]
         if mt.absent_pass and depth > 0:
             # Second pass: the best hypothesis of every pattern of absent markers within the gap
             # is tried with its subtree too. Which marker is absent shows below: a thorax

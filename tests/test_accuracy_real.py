@@ -126,7 +126,7 @@ def test_recorded_real_trial_builtin_template(marker_set, template_source, trial
 
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
-# Measured over 10 markers x 4 CMU trials: no false label in 33 of the 40 cases (11 before the
+# Measured over 10 markers x 4 CMU trials: no false label in 34 of the 40 cases (11 before the
 # elimination and second-pass changes below); see README, Limitations, for the rest.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -151,6 +151,8 @@ ABSENT_CASES = [
     ("cmu_06_01_probable.c3d", "RANK"),  # 98.9 % / 1.1 %: the heel, back after a gap, taken for it
     ("cmu_16_07.c3d", "LKNE"),
     ("cmu_07_01.c3d", "RWRA"),           # 95.0 % / 5.0 % before: RWRB and RFIN swapped
+    ("cmu_07_12.c3d", "LKNE"),           # 95.1 % / 4.9 % before: the shank shifted down (LKNE on
+                                         # LSHN's point, LSHN on LHEE's): see branch_close_weak
     ("cmu_07_12.c3d", "RWRA"),           # 95.0 % / 5.0 % before: the same
     ("cmu_16_07.c3d", "RFHD"),           # 92.4 % / 10.0 % before: the head on 4 head-model points
 ]
@@ -170,6 +172,7 @@ BUILTIN_ABSENT_CASES = [
     ("cmu_07_01.c3d", "LFWT"),
     ("cmu_07_12.c3d", "LFWT"),
     ("cmu_06_01_probable.c3d", "LFWT"),  # 2.5 % / 72 % before: the pelvis on shoulders and head
+    ("cmu_07_12.c3d", "LKNE"),           # 95.1 % / 4.9 % before: as with the template from cmu_02_05
 ]
 
 _ALL_ABSENT_CASES = ([("cmu_02_05.c3d", t, m) for t, m in ABSENT_CASES]
