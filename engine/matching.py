@@ -188,7 +188,7 @@ class MatchOptions:
         The same for a segment none of whose markers shared with its parent is
         labeled (a shank below a thigh without its knee marker: a shank
         shifted down by one marker, SHN on the ankle and the ankle on the
-        heel, fits as well). cmu_07_12 without LKNE: the right shank
+        heel, fits as well). cmu_07_12 without LKNE: the true left shank
         scored 2.3 above the best (15th), the foot below it 2.8 below, 1.3
         less in all.
     scale_prior_rel, scale_prior_weight : float
@@ -1053,6 +1053,7 @@ class _Matcher:
                                            order_ref)
                 scored.sort(key=lambda z: z[0])
         results, seen = [], []
+        limit = max(n_results or max(o.branch, o.branch_trunk), o.branch_max_weak if weak else 0)
         for total, shp, h, body in scored:
             lab = {int(midx[i]): int(j) for i, j in h.items() if j >= 0}
             if lab in seen:
@@ -1061,7 +1062,7 @@ class _Matcher:
             results.append(SegmentMatch(name=seg_name, tracks=lab, score=float(total),
                                         shape_residual=float(shp), n_hypotheses=len(scored),
                                         body_cost=float(body), weak_context=weak))
-            if len(results) > max(n_results or max(o.branch, o.branch_trunk), o.branch_max_weak if weak else 0):
+            if len(results) > limit:
                 break
         if root and scored:
             # The root hypothesis within the gap that the rest of the body fits best is kept

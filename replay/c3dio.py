@@ -414,12 +414,13 @@ def model_output_parameters(point_params) -> set[str]:
 
     Parameters
     ----------
-    point_params : mapping or iterable of str
-        The file's ``POINT`` parameter names (ezc3d's dict, or its keys).
+    point_params : mapping
+        The file's ``POINT`` group as ezc3d gives it (parameter name ->
+        ``{"value": ...}``).
     """
     names = set(point_params)
     out = set(MODEL_OUTPUT_PARAMETERS)
-    if "TYPE_GROUPS" in names and isinstance(point_params, dict):
+    if "TYPE_GROUPS" in names:
         groups = _strings(point_params["TYPE_GROUPS"])[0::2]
         out.update(g.upper() for g in groups if g and g.upper() not in _MARKER_GROUPS)
     return {k for k in out if k in names}
