@@ -151,19 +151,21 @@ def test_first_last_select_frames_and_number_them_like_the_file():
 
 
 def test_model_outputs_and_computed_points_are_not_sent_unless_asked():
-    path = shared_path("pycgm_test_movement.c3d")  # 239 points, 80 of them model outputs
+    # 239 points: 82 declared model outputs (80 angles, forces, moments and powers, and
+    # CentreOfMass and CentreOfMassFloor in POINT:MODELED_MARKERS).
+    path = shared_path("pycgm_test_movement.c3d")
     trial = read_c3d(path)
     source = FrameSource.from_c3d(path, last=4)
-    # The model's computed points (PELO, LFEO ... : segment origins and axes, exactly rigid
-    # with the markers they come from) are left out too; every marker of the marker set
-    # stays.
-    assert source.left_out == {"model outputs": 80, "computed points": 74}
-    assert source.n_markers == 239 - 80 - 74
+    # The model's 76 computed points (PELO, LFEO ... : 19 segment origins and their axes,
+    # exactly rigid with the markers they come from) are left out too; what stays is the 39
+    # markers of the marker set and the 42 unlabeled extra markers.
+    assert source.left_out == {"model outputs": 82, "computed points": 76}
+    assert source.n_markers == 239 - 82 - 76 == 39 + 42
     kept = set(source.names)
     assert {"PELO", "LFEO", "RFEO"}.isdisjoint(kept)
     assert set(builtin_marker_set("pig").markers) <= kept
     assert not any(out for n, out in zip(trial.names, trial.is_model_output) if n in kept)
-    assert "left out: 80 model outputs, 74 computed points" in source.describe()
+    assert "left out: 82 model outputs, 76 computed points" in source.describe()
     everything = FrameSource.from_c3d(path, last=4, include_model_outputs=True)
     assert everything.n_markers == 239 and everything.left_out == {}
 
