@@ -370,6 +370,18 @@ def tracks_points(points_mm: np.ndarray, frags: Fragments, track: np.ndarray) ->
     return out, tmap
 
 
+def _runs(ms_, link_mm, min_mean_mm):
+    """Runs along each row of sorted mean distances ms_ (NaN or inf: no link): neighbours
+    under link_mm apart, over min_mean_mm.  Returns (row, first index, length) per run."""
+    with np.errstate(invalid="ignore"):
+        link = (np.diff(ms_, axis=1) < link_mm) & (ms_[:, 1:] > min_mean_mm)
+    pad = np.zeros((ms_.shape[0], 1), dtype=bool)
+    edge = np.diff(np.concatenate([pad, link, pad], axis=1).astype(np.int8), axis=1)
+    r0, a = np.nonzero(edge == 1)
+    _, b = np.nonzero(edge == -1)
+    return r0, a, b - a + 1
+
+
 def _near_equal_groups(count, mean_d, need, *, max_mean_mm=800.0, link_mm=3.0, min_mean_mm=20.0,
                        max_size=12, tight_mm=0.05):
     """Candidate groups of computed_tracks' axes test, every common point at once.
@@ -395,31 +407,19 @@ def _near_equal_groups(count, mean_d, need, *, max_mean_mm=800.0, link_mm=3.0, m
     mu = np.where(cand[rows], mean_d[rows], np.inf)
     order = np.argsort(mu, axis=1, kind="stable")
     ms_ = np.take_along_axis(mu, order, axis=1)
-    with np.errstate(invalid="ignore"):
-        link = (np.diff(ms_, axis=1) < link_mm) & (ms_[:, 1:] > min_mean_mm)
-    pad = np.zeros((rows.size, 1), dtype=bool)
-    edge = np.diff(np.concatenate([pad, link, pad], axis=1).astype(np.int8), axis=1)
-    r0, a = np.nonzero(edge == 1)
-    _, b = np.nonzero(edge == -1)
-    size = b - a + 1
+    r0, a, size = _runs(ms_, link_mm, min_mean_mm)
     long_ = np.flatnonzero(size > max_size)
     if long_.size:
         # A run too long for axes at link_mm may hide a group at one exact distance among
         # markers at nearly the same distance (a femur's axis ends, 433 mm from its origin,
         # among the dozens of points 400-450 mm from a knee): runs linked at tight_mm
         # inside it are groups too.
-        extra = []
-        for g in long_.tolist():
-            v = ms_[r0[g], a[g]:a[g] + size[g]]
-            tight = np.diff(v) < tight_mm
-            e2 = np.diff(np.concatenate([[False], tight, [False]]).astype(np.int8))
-            sa, sb = np.flatnonzero(e2 == 1), np.flatnonzero(e2 == -1)
-            extra += [(r0[g], a[g] + x, y - x + 1) for x, y in zip(sa.tolist(), sb.tolist())]
-        if extra:
-            er0, ea, esz = (np.array(z, dtype=np.intp) for z in zip(*extra))
-            r0, a, size = np.concatenate([r0, er0]), np.concatenate([a, ea]), np.concatenate([size, esz])
-            by_row = np.argsort(r0, kind="stable")
-            r0, a, size = r0[by_row], a[by_row], size[by_row]
+        pos = np.arange(ms_.shape[1])
+        inside = (pos >= a[long_, None]) & (pos < (a + size)[long_, None])
+        lr, ea, esz = _runs(np.where(inside, ms_[r0[long_]], np.nan), tight_mm, min_mean_mm)
+        r0, a, size = np.concatenate([r0, r0[long_][lr]]), np.concatenate([a, ea]), np.concatenate([size, esz])
+        by_row = np.argsort(r0, kind="stable")
+        r0, a, size = r0[by_row], a[by_row], size[by_row]
     ok = (size >= 3) & (size <= max_size)
     r0, a, size = r0[ok], a[ok], size[ok]
     if r0.size == 0:
