@@ -166,27 +166,27 @@ def _minors(a):
     return s, c
 
 
-def _adjugate_rows(a):
-    """Adjugate of 4x4 matrices given as nested lists of arrays (shape (4, 4, ...)), by
-    Laplace's expansion in 2x2 minors."""
+def _adjugate_sym(a):
+    """The 10 distinct entries of the adjugate of symmetric 4x4 matrices given as nested
+    lists of arrays, by Laplace's expansion in 2x2 minors: rows 00 01 02 03 11 12 13 22 23 33,
+    shape (10, ...)."""
     (s0, s1, s2, s3, s4, s5), (c0, c1, c2, c3, c4, c5) = _minors(a)
     return np.stack([
         a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3,
         -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3,
         a[3][1] * s5 - a[3][2] * s4 + a[3][3] * s3,
         -a[2][1] * s5 + a[2][2] * s4 - a[2][3] * s3,
-        -a[1][0] * c5 + a[1][2] * c2 - a[1][3] * c1,
         a[0][0] * c5 - a[0][2] * c2 + a[0][3] * c1,
         -a[3][0] * s5 + a[3][2] * s2 - a[3][3] * s1,
         a[2][0] * s5 - a[2][2] * s2 + a[2][3] * s1,
-        a[1][0] * c4 - a[1][1] * c2 + a[1][3] * c0,
-        -a[0][0] * c4 + a[0][1] * c2 - a[0][3] * c0,
         a[3][0] * s4 - a[3][1] * s2 + a[3][3] * s0,
         -a[2][0] * s4 + a[2][1] * s2 - a[2][3] * s0,
-        -a[1][0] * c3 + a[1][1] * c1 - a[1][2] * c0,
-        a[0][0] * c3 - a[0][1] * c1 + a[0][2] * c0,
-        -a[3][0] * s3 + a[3][1] * s1 - a[3][2] * s0,
-        a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0]).reshape((4, 4) + np.shape(a[0][0]))
+        a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0])
+
+
+# Row i of a symmetric 4x4 matrix as indices into _adjugate_sym's 10 entries; its diagonal.
+_SYM_ROWS = np.array([[0, 1, 2, 3], [1, 4, 5, 6], [2, 5, 7, 8], [3, 6, 8, 9]])
+_SYM_DIAG = np.array([0, 4, 7, 9])
 
 
 def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
@@ -197,7 +197,8 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
     found by the quaternion characteristic polynomial method (Theobald 2005):
     Newton's iteration on ``det(lambda I - N) = l^4 + c2 l^2 + c1 l + c0`` from an
     upper bound of the largest root (sqrt(Ga Gb)) converges to it monotonically;
-    the eigenvector is the largest row of the adjugate of the symmetric ``N - lambda I``.
+    the eigenvector is the row of the adjugate of the symmetric ``N - lambda I`` whose diagonal
+    entry is largest (the adjugate is symmetric: 10 of its 16 entries are computed).
     Where that row vanishes (a repeated eigenvalue: collinear points) LAPACK's eigh decides.
     """
     n_b = dst.shape[0]
@@ -252,16 +253,19 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
         if n_moving < 0.5 * la.size:
             idx = idx[moving]
             la, c2a, c1a, c0a, tol = la[moving], c2a[moving], c1a[moving], c0a[moving], tol[moving]
-    adj = _adjugate_rows([[nn[i][j] - lam if i == j else nn[i][j] for j in range(4)] for i in range(4)])
-    norm = np.sqrt((adj * adj).sum(1))                                       # (4, B)
-    best = np.argmax(norm, axis=0)
-    top = np.take_along_axis(norm, best[None], 0)[0]
-    q = np.take_along_axis(adj, best[None, None], 0)[0] / np.maximum(top, 1e-300)   # (4, B)
+    # The eigenvector is any nonzero row of the adjugate of the singular N - lambda I, which is
+    # q q^T times a constant: row i's size goes with |q_i|, as its diagonal entry (q_i^2) does,
+    # so the row of the largest diagonal entry is the best conditioned.
+    adj = _adjugate_sym([[nn[i][j] - lam if i == j else nn[i][j] for j in range(4)] for i in range(4)])
+    best = np.argmax(np.abs(adj[_SYM_DIAG]), axis=0)
+    q = adj[_SYM_ROWS[best].T, np.arange(n_b)]                               # (4, B)
+    top = np.sqrt((q * q).sum(0))
+    q /= np.maximum(top, 1e-300)
     # Rayleigh quotient: the eigenvalue to (nearly) machine precision even where Newton
     # crept (two close roots).
     lam = sum(d * q[i] * q[i] for i, d in enumerate(diag)) + 2.0 * sum(
         nn[i][j] * q[i] * q[j] for i in range(4) for j in range(i + 1, 4))
-    weak = ~(top > 1e-8 * scale_n ** 3)
+    weak = ~(top > 1e-8 * scale_n ** 3) & ok              # fits that fail anyway need no eigh
     if weak.any():
         wi = np.flatnonzero(weak)
         n4 = np.stack([np.stack([nn[i][j][wi] for j in range(4)], -1) for i in range(4)], -2)
