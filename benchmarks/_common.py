@@ -218,6 +218,26 @@ def write_unlabeled_copy(trial, out_path: str | os.PathLike, *, rng: np.random.G
             "source_column": p.truth.tolist(), "truth_path": truth_path}
 
 
+def first_frames(trial, n_frames: int):
+    """The trial cut to its first ``n_frames`` frames (a C3DTrial like read_c3d's)."""
+    import dataclasses
+
+    return dataclasses.replace(trial, points_mm=trial.points_mm[:n_frames], raw_points=trial.raw_points[:n_frames],
+                               residuals=trial.residuals[:n_frames])
+
+
+def write_labeled_copy(trial, out_path: str | os.PathLike) -> int:
+    """Write a trial's points as they are (labels and column order kept; declared model
+    outputs left out, as ``label_file`` leaves them out of a recorded file; no analogs):
+    the ``recorded`` variant of a trial cut by ``first_frames``. Returns the columns written."""
+    from kdlabel.replay.c3dio import write_new_c3d
+
+    cols = np.flatnonzero(~np.asarray(trial.is_model_output, dtype=bool))
+    write_new_c3d(out_path, labels=[trial.labels[c] for c in cols], points_mm=trial.points_mm[:, cols],
+                  rate_hz=trial.rate_hz, first_frame=int(trial.first_frame))
+    return int(cols.size)
+
+
 def _finite(value):
     if isinstance(value, (float, np.floating)):
         v = float(value)

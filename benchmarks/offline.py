@@ -23,7 +23,9 @@ ratios).
 Targets (printed PASS/FAIL, never asserted):
 
 * labeling itself (end-to-end minus read and write) of cmu_02_05 (1,854
-  frames, 41 markers) under 0.5 s;
+  frames, 41 markers) under 0.5 s (the requirement names a 1,500-frame
+  41-marker trial: ``--frames 1500`` labels the first 1,500 frames of every
+  trial, so the reference trial is exactly that size);
 * calibration statistics under 100 ms;
 * end to end within 1.5x of ezc3d read + write.
 
@@ -32,6 +34,7 @@ Usage::
     python benchmarks/offline.py                   # 8 trials x 2 variants, median of 3
     python benchmarks/offline.py --quick           # 1 repeat, cmu_02_05 + vicon_PLB4_walk
     python benchmarks/offline.py --trials cmu_02_05 --repeat 5 --json out.json
+    python benchmarks/offline.py --trials cmu_02_05 --frames 1500   # the target's trial size
 """
 
 from __future__ import annotations
@@ -170,12 +173,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--method", default="local-kdtree",
                     choices=("local-kdtree", "similarity-kdtree"))
     ap.add_argument("--seed", type=int, default=0, help="fragmentation/shuffle seed (default 0)")
+    ap.add_argument("--frames", type=int, default=None, metavar="N",
+                    help="label only the first N frames of every trial (both variants are then "
+                         "written to a temporary C3D first; default: whole trials)")
     ap.add_argument("--json", metavar="OUT.json", help="also write all samples and medians as JSON")
     ap.add_argument("--keep", metavar="DIR", help="write the temporary files to DIR and keep them")
     args = ap.parse_args(argv)
     repeat = args.repeat if args.repeat is not None else (1 if args.quick else 3)
     if repeat < 1:
         ap.error("--repeat must be >= 1")
+    if args.frames is not None and args.frames < 10:
+        ap.error(f"--frames: expected at least 10 frames, got {args.frames}")
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
@@ -190,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
         models = _common.prepare_models(work, {tr.model for tr in trials})
         model_s = time.perf_counter() - t
         env = _common.environment()
-        print(f"# kdlabel offline benchmark: method {args.method}, median of {repeat} repeat(s); "
+        print(f"# kdlabel offline benchmark: method {args.method}, median of {repeat} repeat(s)"
+              f"{f', first {args.frames} frames of every trial' if args.frames else ''}; "
               f"{env['cpu_count']} CPUs, load average {', '.join(f'{x:.2f}' for x in env['load_average'] or [])}; "
               f"git {env['git_commit']}{' (engine/replay/daemon modified)' if env['engine_replay_daemon_modified'] else ''}")
         for key, m in models.items():
@@ -210,9 +219,15 @@ def main(argv: list[str] | None = None) -> int:
             n_frames = n_cols = 0
             try:
                 trial = read_c3d(src)
+                if args.frames is not None and trial.n_frames > args.frames:
+                    trial = _common.first_frames(trial, args.frames)
+                    src = None
                 n_frames = trial.n_frames
-                if variant == "recorded":
+                if variant == "recorded" and src is not None:
                     in_path, n_cols = src, trial.n_points
+                elif variant == "recorded":
+                    in_path = os.path.join(work, f"{tr.name}_first{args.frames}.c3d")
+                    n_cols = _common.write_labeled_copy(trial, in_path)
                 else:
                     in_path = os.path.join(work, f"{tr.name}_fragmented.c3d")
                     info = _common.write_unlabeled_copy(
@@ -251,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.json:
             _common.write_json(args.json, {
                 "benchmark": "offline", "repeat": repeat, "method": args.method,
-                "seed": args.seed, "environment": env, "models": models,
+                "seed": args.seed, "frames": args.frames, "environment": env, "models": models,
                 "targets": {"label_only_s": LABEL_TARGET_S, "calibration_s": CALIBRATION_TARGET_S,
                             "ratio": RATIO_TARGET, "reference_trial": _common.REFERENCE_TRIAL},
                 "results": results})
