@@ -191,6 +191,18 @@ class MatchOptions:
         heel, fits as well). cmu_07_12 without LKNE: the true left shank
         scored 2.3 above the best (15th), the foot below it 2.8 below, 1.3
         less in all.
+    branch_pattern, branch_pattern_gap : int, float
+        Second pass, segments just below the root (thorax, thighs): up to
+        *branch_pattern* hypotheses of each pattern of absent markers are
+        tried with their subtree, those after the pattern's first when
+        within *branch_pattern_gap* of the segment's best (deeper segments:
+        the pattern's best alone). A marker's absence does not say which
+        point is which: cmu_07_01 without CLAV, the thorax that puts C7 on
+        RSHO scores 3.6 better than the true one (6th, the same pattern),
+        and the right arm below it shifts down to the leg (51 worse in all);
+        cmu_07_01 without RTHI, the true thigh (RKNE alone) is 2nd of its
+        pattern, 0.7 behind RKNE put on the shank's RSHN (the shank, without
+        RSHN then, 4.5 worse in all).
     scale_prior_rel, scale_prior_weight : float
         Soft prior tying the root's scale to the point cloud's size.
     mirror_weight, mirror_rel, mirror_check : float
@@ -291,6 +303,8 @@ class MatchOptions:
     branch_close_weak: float = 3.0
     branch_max_weak: int = 16
     branch_max: int = 4
+    branch_pattern: int = 8
+    branch_pattern_gap: float = 4.0
     cache_results: int = 12
     scale_step: float = 0.005
     scale_prior_rel: float = 0.3
@@ -1500,12 +1514,23 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
             # is tried with its subtree too. Which marker is absent shows below: a thorax
             # without C7 that puts C7 on a shoulder point and leaves CLAV out fits a little
             # better on its own than the one that leaves C7 out, and shifts the arm below.
+            # Below the root, where one choice decides a whole limb or the upper body, more
+            # hypotheses of one pattern are tried (see MatchOptions.branch_pattern).
             seg_idx = ms.segment_indices(seg_name)
-            patterns = {frozenset(m for m in seg_idx if m not in r.tracks and mk[m] < 0) for r in results}
+
+            def pattern(r):
+                return frozenset(m for m in seg_idx if m not in r.tracks and mk[m] < 0)
+
+            per_pattern = mt.o.branch_pattern if depth == 1 else 1
+            n_pat: dict = {}
+            for r in results:
+                n_pat[pattern(r)] = n_pat.get(pattern(r), 0) + 1
             for r in every:
-                pat = frozenset(m for m in seg_idx if m not in r.tracks and mk[m] < 0)
-                if pat not in patterns and r.score <= s0 + mt.o.branch_gap:
-                    patterns.add(pat)
+                pat = pattern(r)
+                n = n_pat.get(pat, 0)
+                gap = mt.o.branch_gap if n == 0 else mt.o.branch_pattern_gap
+                if n < per_pattern and r.score <= s0 + gap and all(r is not r2 for r2 in results):
+                    n_pat[pat] = n + 1
                     results.append(r)
     if depth == 0 and results:
         # The whole-body fit is what tells the root apart from a few points of a limb that

@@ -127,7 +127,8 @@ def test_recorded_real_trial_builtin_template(marker_set, template_source, trial
 
 # Real trials with one marker removed entirely (template from another subject, fragmented).
 # Measured over 10 markers x 4 CMU trials: no false label in 34 of the 40 cases (11 before the
-# elimination and second-pass changes below); see README, Limitations, for the rest.
+# elimination and second-pass changes below); over all 41 markers x 4 trials (fragmentation
+# seed 1): 141 of the 164 (137 before MatchOptions.branch_pattern); see README, Limitations.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
     ("cmu_07_12.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
@@ -155,6 +156,11 @@ ABSENT_CASES = [
                                          # LSHN's point, LSHN on LHEE's): see branch_close_weak
     ("cmu_07_12.c3d", "RWRA"),           # 95.0 % / 5.0 % before: the same
     ("cmu_16_07.c3d", "RFHD"),           # 92.4 % / 10.0 % before: the head on 4 head-model points
+    ("cmu_07_01.c3d", "CLAV"),           # 72.5 % / 22.5 % before: C7 on RSHO, the right arm shifted
+                                         # down to the right leg: see MatchOptions.branch_pattern
+    ("cmu_06_01_probable.c3d", "CLAV"),  # 49.9 % / 37.5 % before: the upper body shifted
+    ("cmu_07_01.c3d", "RTHI"),           # 97.5 % / 2.5 % before: RTHI on RSHN
+    ("cmu_07_12.c3d", "RTHI"),           # 97.5 % / 2.5 % before: the same
 ]
 
 
