@@ -48,7 +48,13 @@ def _prediction_errors(ks, sets, ev):
     rows = np.arange(b)
     ref = x[rows, first]                                   # (B, j, 3)
     ref_t = target[rows, first]                            # (B, 3)
-    r, t, s, _ = fit_transform(ref[:, None], x, compute_rms=False)
+    # Markers of one segment share candidate partners: a partner set with the same reference
+    # frame is one fit, whichever marker it predicts (a third of the triples on a CMU trial).
+    key = np.concatenate([np.sort(sets, axis=1), first[:, None]], axis=1)
+    _, u, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    r, t, s, _ = fit_transform(ref[u][:, None], x[u], compute_rms=False)
+    r, t, s = r[inv], t[inv], s[inv]
     pred = s[..., None] * np.einsum("bfij,bj->bfi", r, ref_t) + t
     e = np.linalg.norm(pred - target, axis=-1)             # (B, f); NaN where not visible
     e = np.where(tv & np.isfinite(e), e, np.nan)
