@@ -30,6 +30,7 @@ heel taken for the ankle) loses when its children fail to fit.
 
 from __future__ import annotations
 
+import collections
 import functools
 import heapq
 import logging
@@ -1522,15 +1523,12 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
                 return frozenset(m for m in seg_idx if m not in r.tracks and mk[m] < 0)
 
             per_pattern = mt.o.branch_pattern if depth == 1 else 1
-            n_pat: dict = {}
-            for r in results:
-                n_pat[pattern(r)] = n_pat.get(pattern(r), 0) + 1
+            n_pat = collections.Counter(pattern(r) for r in results)
             for r in every:
                 pat = pattern(r)
-                n = n_pat.get(pat, 0)
-                gap = mt.o.branch_gap if n == 0 else mt.o.branch_pattern_gap
-                if n < per_pattern and r.score <= s0 + gap and all(r is not r2 for r2 in results):
-                    n_pat[pat] = n + 1
+                gap = mt.o.branch_gap if n_pat[pat] == 0 else mt.o.branch_pattern_gap
+                if n_pat[pat] < per_pattern and r.score <= s0 + gap and all(r is not r2 for r2 in results):
+                    n_pat[pat] += 1
                     results.append(r)
     if depth == 0 and results:
         # The whole-body fit is what tells the root apart from a few points of a limb that
