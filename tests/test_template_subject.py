@@ -528,11 +528,12 @@ def test_batched_procrustes_means_equal_one_set_at_a_time():
         q[i] = shape @ rot.T + a * 200 + rng.normal(size=(9, 3))
     q[rng.random((f, 9)) < 0.25] = np.nan
     sets = [np.array([0, 1, 2, 3]), np.array([4, 5, 6, 7, 8, 0]), np.array([8, 2, 5, 7, 1])]
-    got = _procrustes_means(q, sets)
-    for st, g in zip(sets, got):
-        sub = q[:, st]
-        both = ~np.isnan(sub[:, 0, 0]) & ((~np.isnan(sub[:, 1:, 0])).sum(1) >= 3)
-        np.testing.assert_allclose(g, procrustes_mean(sub[both]), atol=1e-8)
+    for n_iter in (2, 3):      # 2: what SubjectModel.fit uses
+        got = _procrustes_means(q, sets, n_iter=n_iter)
+        for st, g in zip(sets, got):
+            sub = q[:, st]
+            both = ~np.isnan(sub[:, 0, 0]) & ((~np.isnan(sub[:, 1:, 0])).sum(1) >= 3)
+            np.testing.assert_allclose(g, procrustes_mean(sub[both], n_iter=n_iter), atol=1e-8)
 
 
 # --------------------------------------------------------------------------
