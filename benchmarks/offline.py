@@ -219,11 +219,11 @@ def main(argv: list[str] | None = None) -> int:
             n_frames = n_cols = 0
             try:
                 trial = read_c3d(src)
-                if args.frames is not None and trial.n_frames > args.frames:
+                cropped = args.frames is not None and trial.n_frames > args.frames
+                if cropped:
                     trial = _common.first_frames(trial, args.frames)
-                    src = None
                 n_frames = trial.n_frames
-                if variant == "recorded" and src is not None:
+                if variant == "recorded" and not cropped:
                     in_path, n_cols = src, trial.n_points
                 elif variant == "recorded":
                     in_path = os.path.join(work, f"{tr.name}_first{args.frames}.c3d")

@@ -219,7 +219,8 @@ class MatchOptions:
         distances (absolute, scaled, plus relative to the distance).
     extra_std_mm : float
         An extra's distance to a hypothesis track counts by how rigid the pair
-        is in the trial: weight ``1 / (1 + (std / extra_std_mm)**2)``. A wand's cluster markers move with each other to 1 mm, a knee
+        is in the trial: weight ``1 / (1 + (std / extra_std_mm)**2)``. A
+        wand's cluster markers move with each other to 1 mm, a knee
         marker slides on the thigh by 5 mm and sits 20 mm off the static's
         place in a walk: the cluster's distances tell which point is the wand
         marker, the knee's do not (pycgm_test_movement's LTHI and the wand
