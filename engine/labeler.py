@@ -61,7 +61,12 @@ class LabelOptions:
         Longest calibration window.
     min_coverage : float
         A track takes part in calibration when present in at least this
-        fraction of the window.
+        fraction of the window. A marker that falls off (or is put on) during
+        the trial is seen in part of it; left out, it is an absent marker to
+        the matching, whose label then often lands on a neighbour (half the
+        window before: on four CMU trials with one marker seen in the first
+        30 % or the last 40 % only, 100 and 99 of 144 cases met the accuracy
+        targets, against 121 and 122 with a quarter).
     n_samples : int
         Window frames sampled for matching.
     max_stat_frames : int
@@ -114,11 +119,16 @@ class LabelOptions:
         frames, distance std within *late_std_mm*, mean within
         max(*late_abs_mm*, *late_rel* of the distance), half of it for
         variable markers); see :func:`_late_tracks`.
+    merge_pieces, min_piece_coverage : bool, float
+        Tracks that are pieces of one marker (seen apart in time, rigid with the same
+        partners at the same distances), each seen in at least *min_piece_coverage* of the
+        window, take part in the calibration as one track when together they cover
+        *min_coverage*; see :func:`_pieces_of_one_marker`.
     match : MatchOptions
     """
 
     window_s: float = 10.0
-    min_coverage: float = 0.5
+    min_coverage: float = 0.25
     n_samples: int = 12
     max_stat_frames: int = 300
     rigid_tol_mm: float = 12.0
@@ -139,6 +149,8 @@ class LabelOptions:
     segment_abs_mm: float = 10.0
     segment_sigmas: float = 4.0
     late_tracks: bool = True
+    merge_pieces: bool = True
+    min_piece_coverage: float = 0.1
     late_min_frames: int = 20
     late_std_mm: float = 10.0
     late_abs_mm: float = 25.0
@@ -321,7 +333,7 @@ def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOp
             continue
         unl = np.flatnonzero((tm < 0) & (present.sum(0) >= o.late_min_frames))
         if unl.size == 0:
-            return
+            break
         found = None
         for seg in ms.segments:
             idx = list(ms.segment_indices(seg.name))
@@ -356,6 +368,117 @@ def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOp
             for c in found:
                 tm[c], tc[c] = k, 0.5
             marker_track[k] = found[0]
+    _late_pieces(track_pts, tm, tc, template, o, present, distances)
+
+
+def _late_pieces(track_pts, tm, tc, template: Template, o: LabelOptions, present, distances) -> None:
+    """Label, in place, the unlabeled tracks that are another piece of one labeled marker.
+
+    A marker cut in two by a long gap has two tracks that may both take part in the
+    calibration (each seen in a good part of the window); :func:`_pieces_of_one_marker`
+    joins them when both are rigid with two same partners, and the matching labels one
+    otherwise. The other keeps that marker's own distances to the segment mates the marker's
+    track is rigid with (distance std, and the difference of the mean distances, within
+    ``late_std_mm``; two such mates, or one when every template marker is labeled) and never
+    overlaps any track of that marker in time by more than a few frames: it is that marker,
+    when it is so for one marker only. (The subject model's prediction, which labels later
+    fragments, can be far off where the marker was never seen with its partners: 49 mm for a
+    knee seen only in the second half of a range-of-motion trial.)
+    """
+    ms = template.marker_set
+    tracks_of: dict = {}
+    for j, m in enumerate(tm):
+        if m >= 0:
+            tracks_of.setdefault(int(m), []).append(j)
+    # With every marker labeled, an unlabeled track is a ghost or a piece of a labeled marker:
+    # one mate the marker is rigid with then tells (a wand such as UPA is rigid with its
+    # segment's elbow only); else two.
+    n_rigid = 1 if all(m in tracks_of for m in np.flatnonzero(template.present)) else 2
+    tol = o.late_std_mm
+    unl = np.flatnonzero((tm < 0) & (present.sum(0) >= o.late_min_frames))
+    for c in unl:
+        hits = []
+        for m2, js in tracks_of.items():
+            if any((present[:, c] & present[:, j2]).sum() > 5 for j2 in js):
+                continue
+            j2 = js[0]
+            for seg in ms.segments:
+                idx = list(ms.segment_indices(seg.name))
+                if m2 not in idx:
+                    continue
+                mates = [m for m in idx if m != m2 and m in tracks_of]
+                if len(mates) < 2:
+                    continue
+                tr = [tracks_of[m][0] for m in mates]
+                dc, dj = distances(int(c), tr), distances(j2, tr)
+                if dc is None or dj is None:
+                    continue
+                rigid = dj.std(axis=0) <= tol
+                if (rigid.sum() >= n_rigid and (dc.std(axis=0)[rigid] <= tol).all()
+                        and (np.abs(dc.mean(axis=0) - dj.mean(axis=0))[rigid] <= tol).all()):
+                    hits.append(m2)
+                    break
+        if len(hits) == 1:
+            tm[c], tc[c] = hits[0], 0.5
+            tracks_of[hits[0]].append(int(c))
+
+
+def _pieces_of_one_marker(present_w, std, mean, count, o: LabelOptions) -> dict:
+    """Calibration tracks that are pieces of one marker: {head: [other pieces]} (local indices).
+
+    Two tracks are pieces of one marker when they are seen together in at most a few frames
+    and both move rigidly (distance std within ``late_std_mm``, seen together in 5 sampled
+    frames or more) with at least two same partner tracks, at the same mean distances
+    (within ``late_std_mm``) from the three nearest of them. The pairs of least difference
+    are joined first; a piece joins a group only when it overlaps none of its pieces.
+
+    Parameters
+    ----------
+    present_w : ndarray of shape (n_frames, n_tracks) bool
+    std, mean, count : ndarray of shape (n_tracks, n_tracks)
+        Distance statistics of the tracks over the window (see ``distance_std``).
+    """
+    n = std.shape[0]
+    if n < 4:
+        return {}
+    pw = present_w.astype(np.int32)
+    overlap = pw.T @ pw                                     # frames seen together
+    tol = o.late_std_mm
+    with np.errstate(invalid="ignore"):
+        rigid = (std <= tol) & (count >= 5)
+    np.fill_diagonal(rigid, False)
+    cand = []
+    for i in range(n):
+        if rigid[i].sum() < 2:
+            continue
+        for j in np.flatnonzero(overlap[i, i + 1:] <= 5) + i + 1:
+            both = rigid[i] & rigid[j]
+            both[[i, j]] = False
+            if both.sum() < 2:
+                continue
+            # The nearest partners: over a short piece in which the subject hardly moves, far
+            # tracks look rigid too, and their distances change between the pieces.
+            near = np.flatnonzero(both)
+            near = near[np.argsort(mean[i, near] + mean[j, near])[:3]]
+            diff = float(np.abs(mean[i, near] - mean[j, near]).max())
+            if diff <= tol:
+                cand.append((diff, i, int(j)))
+    if not cand:
+        return {}
+    group = {i: [i] for i in range(n)}
+    for _, i, j in sorted(cand):
+        gi, gj = group[i], group[j]
+        if gi is gj or any(overlap[a, b] > 5 for a in gi for b in gj):
+            continue
+        gi.extend(gj)
+        for b in gj:
+            group[b] = gi
+    out = {}
+    for g in {id(g): g for g in group.values()}.values():
+        if len(g) > 1:
+            g = sorted(g, key=lambda a: -pw[:, a].sum())
+            out[g[0]] = g[1:]
+    return out
 
 
 def _sample_frames(present_w, n_samples):
@@ -382,7 +505,9 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
     present = ~np.isnan(track_pts[..., 0])
     w0, w1 = choose_window(present, length=max(int(round(o.window_s * rate_hz)), 2))
     cover = present[w0:w1].mean(0)
-    ids = np.flatnonzero((cover >= o.min_coverage) & (present[w0:w1].sum(0) >= 5))
+    # Shorter tracks are looked at too when they may be pieces of one marker (see below).
+    lo = min(o.min_coverage, o.min_piece_coverage) if o.merge_pieces else o.min_coverage
+    ids = np.flatnonzero((cover >= lo) & (present[w0:w1].sum(0) >= 5))
     if ids.size >= 3:
         # A marker moves rigidly with at least its segment mates; points that move rigidly with
         # nothing (ghosts, angles or forces stored as points) take no part in calibration.
@@ -390,25 +515,52 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
         np.fill_diagonal(std0, np.inf)
         n_partners = (np.where(np.isnan(std0), np.inf, std0) <= o.partner_std_mm).sum(1)
         ids = ids[n_partners >= o.min_partners]
+    t = time.perf_counter()
+    win = track_pts[w0:w1, ids]
+    head_of = {}
+    if ids.size >= 3:
+        std, mean, count = distance_std(win, max_samples=o.max_stat_frames)
+        pieces = _pieces_of_one_marker(~np.isnan(win[..., 0]), std, mean, count, o) if o.merge_pieces else {}
+        if pieces:
+            # Pieces of one marker (a long gap between them) take part as one track: as two
+            # tracks of one marker, the second is a ready point for a neighbour's label.
+            win = win.copy()
+            for head, rest in pieces.items():
+                for j in rest:
+                    miss = np.isnan(win[:, head, 0])
+                    win[miss, head] = win[miss, j]
+            dropped = [j for rest in pieces.values() for j in rest]
+            head_of = {int(ids[j]): int(ids[h]) for h, rest in pieces.items() for j in rest}
+            keep = np.setdiff1d(np.arange(ids.size), dropped)
+            ids, win = ids[keep], win[:, keep]
+        # Tracks (with their other pieces) seen in under min_coverage of the window are left to
+        # the later stages.
+        short = (~np.isnan(win[..., 0])).mean(axis=0) < o.min_coverage
+        if short.any():
+            gone = set(ids[short].tolist())
+            head_of = {j: h for j, h in head_of.items() if h not in gone}
+            ids, win = ids[~short], win[:, ~short]
+        if (pieces or short.any()) and ids.size >= 3:
+            std, mean, _ = distance_std(win, max_samples=o.max_stat_frames)
     if ids.size < 3:
         raise LabelingError(f"calibration window frames {w0}-{w1}: only {ids.size} tracks are present "
                             f"long enough (need at least 3)")
-    t = time.perf_counter()
-    win = track_pts[w0:w1, ids]
-    std, mean, _ = distance_std(win, max_samples=o.max_stat_frames)
     timings["calibration"] = time.perf_counter() - t
     t = time.perf_counter()
     clusters = hierarchical_rigid_clusters(std, rigid_tol_mm=o.rigid_tol_mm)
     timings["clustering"] = time.perf_counter() - t
     t = time.perf_counter()
-    rows = _sample_frames(present[w0:w1][:, ids], o.n_samples)
+    present_w = ~np.isnan(win[..., 0])
+    rows = _sample_frames(present_w, o.n_samples)
     match = match_articulated(template, win[rows], std, mean, options=o.match, cluster_labels=clusters.labels,
-                              coverage=present[w0:w1][:, ids].mean(axis=0))
+                              coverage=present_w.mean(axis=0))
     timings["matching"] = time.perf_counter() - t
     tm = np.full(n_tracks, -1)
     tc = np.zeros(n_tracks)
     tm[ids] = match.track_marker
     tc[ids] = match.track_confidence
+    for j, h in head_of.items():
+        tm[j], tc[j] = tm[h], tc[h]
     if o.late_tracks:
         _late_tracks(track_pts, tm, tc, template, match.scale, o)
     return Calibration(window=(w0, w1), track_ids=ids, clusters=clusters.labels, part=clusters.part,

@@ -176,35 +176,73 @@ def test_trial_missing_a_marker_entirely(missing):
     assert not np.isin(res.assignment, np.flatnonzero(truth < 0)).any(), "a ghost took a marker's label"
 
 
-def test_marker_seen_in_two_short_halves_is_labeled():
-    """LFIN's trajectory comes in two pieces, each under half the trial (the calibration window),
-    0.7 s apart (too far to be stitched): no calibration track is LFIN, and its hand has only two
-    other markers, so neither the subject model nor the template can predict it. The tracks
-    too short for calibration that keep the template's distances to LWRA and LWRB are LFIN."""
-    from kdlabel.engine.labeler import LabelOptions
-
+def _lfin_in_two_pieces(a_frac, b_frac):
+    """A synthetic cmu41 trial whose LFIN is seen before a_frac and after b_frac of it only, as
+    two columns (too far apart to be stitched), columns shuffled: (points, truth, n_seen)."""
     tr = _trial(11, duration_s=4.0)
     ms = builtin_marker_set("cmu41")
-    tmpl = builtin_template("cmu41")
     k = ms.index("LFIN")
     n = tr.points_mm.shape[0]
-    a, b = int(0.42 * n), int(0.58 * n)
+    a, b = int(a_frac * n), int(b_frac * n)
     pts = tr.points_mm.copy()
     first, second = pts[:, k].copy(), pts[:, k].copy()
     first[a:] = np.nan
     second[:b] = np.nan
     pts = np.concatenate([np.delete(pts, k, axis=1), first[:, None], second[:, None]], axis=1)
     truth = np.array([m for m in range(ms.n_markers) if m != k] + [k, k])
-    rng = np.random.default_rng(0)
-    order = rng.permutation(pts.shape[1])
-    pts, truth = pts[:, order], truth[order]
-    res = label_trial(pts, tmpl, rate_hz=tr.rate_hz)
-    sc = score(res.assignment, truth, pts, ms)
-    assert sc.per_marker_missed.get("LFIN", 0) <= 0.02 * (n - (b - a)), sc
-    assert sc.false == 0.0, sc
-    # Without that step LFIN is never labeled.
-    off = label_trial(pts, tmpl, rate_hz=tr.rate_hz, options=LabelOptions(late_tracks=False))
-    assert score(off.assignment, truth, pts, ms).per_marker_missed.get("LFIN", 0) >= 0.9 * (n - (b - a))
+    order = np.random.default_rng(0).permutation(pts.shape[1])
+    return pts[:, order], truth[order], n - (b - a), tr.rate_hz
+
+
+def test_marker_seen_in_two_short_pieces_is_labeled():
+    """LFIN's trajectory comes in two pieces, each under LabelOptions.min_coverage (a quarter)
+    of the trial, the calibration window, 2.4 s apart; its hand has only two other markers, so
+    neither the subject model nor the template can predict it. The two pieces keep the same
+    distances to the same rigid partners and never overlap: they take part in the calibration
+    as one track (LabelOptions.merge_pieces), which is LFIN. Without that, no calibration track
+    is LFIN, and the tracks too short for calibration that keep the template's distances to
+    LWRA and LWRB are LFIN (LabelOptions.late_tracks)."""
+    from kdlabel.engine.labeler import LabelOptions
+
+    ms = builtin_marker_set("cmu41")
+    tmpl = builtin_template("cmu41")
+    pts, truth, n_seen, rate_hz = _lfin_in_two_pieces(0.2, 0.8)
+    for opts in (None, LabelOptions(merge_pieces=False)):
+        res = label_trial(pts, tmpl, rate_hz=rate_hz, options=opts)
+        sc = score(res.assignment, truth, pts, ms)
+        assert sc.per_marker_missed.get("LFIN", 0) <= 0.02 * n_seen, (opts, sc)
+        assert sc.false == 0.0, (opts, sc)
+    # Without both steps LFIN is never labeled.
+    off = label_trial(pts, tmpl, rate_hz=rate_hz, options=LabelOptions(late_tracks=False, merge_pieces=False))
+    assert score(off.assignment, truth, pts, ms).per_marker_missed.get("LFIN", 0) >= 0.9 * n_seen
+
+
+def test_second_piece_of_a_calibrated_marker_is_labeled():
+    """A synthetic pig range-of-motion trial (fragmented) whose LKNE and LUPA come as two tracks
+    each, of about half the trial: both take part in the calibration (a marker that fell off, or
+    was put on, during the trial is seen in part of the window; left out, the matching took it
+    for absent and put its label on a neighbour). Two tracks that never overlap in time and keep
+    the same distances to the same rigid partners are one marker: joined before the matching,
+    or labeled after it like the piece it labeled. The subject model could not say so: LKNE,
+    seen with its partners in the second half only, is predicted 49 mm off in the first (179
+    frames missed when the second piece was left to it)."""
+    from kdlabel.engine.labeler import LabelOptions
+
+    ms = builtin_marker_set("pig")
+    tr = generate_trial(marker_set="pig", motion="rom", duration_s=6.0, rate_hz=60.0, height_m=1.6,
+                        seed=20, noise_mm=0.5, soft_tissue_mm=1.0)
+    x, truth = unlabeled_input(tr.points_mm, np.arange(ms.n_markers), rate_hz=tr.rate_hz, seed=20)
+    assert LabelOptions().min_coverage <= 0.45
+    res = label_trial(x, builtin_template("pig"), rate_hz=tr.rate_hz)
+    sc = score(res.assignment, truth, x, ms)
+    assert sc.false == 0.0, f"{sc}; false {sc.per_marker_false}"
+    assert sc.per_marker_missed.get("LKNE", 0) <= 5 and sc.per_marker_missed.get("LUPA", 0) <= 5, \
+        f"{sc}; missed {sc.per_marker_missed}"
+    # Without those steps (LabelOptions.merge_pieces and late_tracks) the pieces stay unlabeled.
+    off = label_trial(x, builtin_template("pig"), rate_hz=tr.rate_hz,
+                      options=LabelOptions(late_tracks=False, merge_pieces=False))
+    missed = score(off.assignment, truth, x, ms).per_marker_missed
+    assert missed.get("LKNE", 0) >= 150 and missed.get("LUPA", 0) >= 50, missed
 
 
 def test_elimination_gives_a_contested_track_to_the_segment_whose_template_places_it():
