@@ -582,11 +582,7 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # one more of them, though it misses the fourth (a foot model's toe point at 0.044 mm
     # from one of its five, 0.03 from the others): a measured marker is never that rigid
     # with points computed from other markers.
-    if flagged.any():
-        for j in np.flatnonzero(~flagged & ((exact & flagged[None]).sum(1) >= 3)):
-            nb = np.flatnonzero(exact[j] & apart[j] & flagged)
-            if nb.size >= 3 and (exact[np.ix_(nb, nb)] & apart[np.ix_(nb, nb)]).sum() >= 6:
-                flagged[j] = True
+    _join_flagged(exact, apart, flagged)
     # Segment axes: three or more points at *identical* distances from a common point at every
     # frame are the ends of a computed frame's axes (a segment's anterior, lateral and proximal
     # axis points around its origin). Two alone may be markers with the common point computed
@@ -631,6 +627,8 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     pairs = np.triu(pairs, 1)
     rows_j = np.flatnonzero(pairs.any(axis=1))
     if rows_j.size == 0:
+        # The rules since may have flagged a group's points (axis ends) after the join above.
+        _join_flagged(exact, apart, flagged)
         return flagged
     with np.errstate(invalid="ignore"):
         body = nanmedian(np.where(flagged[None, :, None], np.nan, q), axis=1)[:, None]
@@ -659,4 +657,19 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
                         dk = np.nanmedian(np.linalg.norm(q[both, k] - c_loc, axis=-1))
             if np.isfinite(dj) and np.isfinite(dk):
                 flagged[j if dj < dk else k] = True
+    # Once more, with the points flagged since (a piece of a foot model's toe point exact with
+    # three of its points that only the axis and pair rules flag: cmu_16_07 fragmented).
+    _join_flagged(exact, apart, flagged)
     return flagged
+
+
+def _join_flagged(exact, apart, flagged) -> None:
+    """Flag, in place, every point exact with three flagged points, two pairs of which are
+    exact with each other (points of one computed group: the third pair may miss by a
+    hair, 0.041 mm against 0.04 on cmu_16_07's right foot model)."""
+    if not flagged.any():
+        return
+    for j in np.flatnonzero(~flagged & ((exact & flagged[None]).sum(1) >= 3)):
+        nb = np.flatnonzero(exact[j] & apart[j] & flagged)
+        if nb.size >= 3 and (exact[np.ix_(nb, nb)] & apart[np.ix_(nb, nb)]).sum() >= 4:
+            flagged[j] = True

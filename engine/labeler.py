@@ -284,9 +284,9 @@ def choose_window(present: np.ndarray, *, length: int) -> tuple[int, int]:
 def _late_tracks(track_pts, tm, tc, template: Template, scale: float, o: LabelOptions) -> None:
     """Label, in place, markers the calibration left out with tracks too short to take part in it.
 
-    A marker whose trajectory the trial cuts into pieces each shorter than
-    ``min_coverage`` of the window (a toe seen in two halves) has no
-    calibration track. A track still unlabeled is that marker when it keeps
+    A marker whose trajectory the trial cuts into pieces that, even joined
+    (:func:`_pieces_of_one_marker`), cover less than ``min_coverage`` of the
+    window has no calibration track. A track still unlabeled is that marker when it keeps
     the template's distances (at the subject's scale) to at least two
     labeled markers of one of the marker's segments, rigidly (distance std
     within ``late_std_mm``), and no other track that overlaps it in time
