@@ -101,3 +101,28 @@ def test_pycgm_movement_every_segment_point_found():
     assert segment_points <= set(names)
     assert segment_points <= flagged, f"not flagged: {sorted(segment_points - flagged)}"
     assert flagged == segment_points, f"markers flagged: {sorted(flagged - segment_points)}"
+
+
+def test_cmu_16_07_foot_model_pieces_all_found():
+    """cmu_16_07 carries a foot model (``RTOE1``-``RTOE3``, ``RTO0`` ..., exact with each other)
+    beside its markers. Cut into fragments (seed 1 of the accuracy sweeps, LSHN removed), a
+    169-frame piece of RTOE3 is exact (0.03 mm) with three flagged pieces of its group, and was
+    kept as a marker: those three are flagged by the axis and pair rules, after the rule that
+    joins a point to a flagged group, and one pair of them is exact to 0.041 mm only. Taking
+    part in the calibration, the piece then took an absent LSHN's or RMT5's label."""
+    from kdlabel.engine.perturb import make_unlabeled
+
+    trial = read_c3d(shared_path("cmu_16_07.c3d"))
+    p = np.asarray(trial.points_mm, float).copy()
+    p[:, trial.is_model_output] = np.nan
+    names = list(trial.names)
+    u = make_unlabeled(p, rate_hz=trial.rate_hz, seed=1, fragment=True, drop=(names.index("LSHN"),))
+    x, _ = remove_duplicates(u.points_mm.copy())
+    got = computed_tracks(x, std_mm=0.04, max_samples=300, min_count=25)
+    foot = np.isin(np.array(names, dtype=object)[np.maximum(u.truth, 0)], ["RTOE1", "RTOE2", "RTOE3", "RTO0"])
+    foot &= u.truth >= 0
+    seen = ~np.isnan(x[..., 0]).all(axis=0)
+    missed = [(names[u.truth[c]], int((~np.isnan(x[:, c, 0])).sum())) for c in np.flatnonzero(foot & seen & ~got)]
+    assert foot.sum() >= 8 and not missed, f"foot-model pieces kept as markers: {missed}"
+    markers = truth_markers([names[t] if t >= 0 else "" for t in u.truth], builtin_marker_set("cmu41")) >= 0
+    assert not (got & markers).any()
