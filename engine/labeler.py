@@ -65,8 +65,9 @@ class LabelOptions:
         the trial is seen in part of it; left out, it is an absent marker to
         the matching, whose label then often lands on a neighbour (half the
         window before: on four CMU trials with one marker seen in the first
-        30 % or the last 40 % only, 100 and 99 of 144 cases met the accuracy
-        targets, against 121 and 122 with a quarter).
+        30 %, the last 40 %, or the first and last 20 % only, 100 and 99 of
+        144 cases met the accuracy targets on two fragmentation seeds; 142
+        and 140 with a quarter and pieces joined, see *merge_pieces*).
     n_samples : int
         Window frames sampled for matching.
     max_stat_frames : int
