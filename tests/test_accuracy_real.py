@@ -445,6 +445,14 @@ def test_whole_foot_hidden_and_back_is_labeled_again():
     x, truth = unlabeled_input(pts, cm, rate_hz=trial.rate_hz, seed=0, fragmented=False)
     sc = score(label_trial(x, tmpl, rate_hz=trial.rate_hz).assignment, truth, x, ms)
     assert sc.correct >= CORRECT_MIN and sc.false <= FALSE_MAX, f"{sc}; missed {sc.per_marker_missed}"
-    off = label_trial(x, tmpl, rate_hz=trial.rate_hz, options=LabelOptions(assign_segments=False))
+    # The four pieces also take part in the calibration now (a quarter of the window each):
+    # joined to the foot's first pieces before the matching (LabelOptions.merge_pieces), or
+    # labeled after it like them (late_tracks). Each of the three steps alone finds them.
+    steps = ("assign_segments", "merge_pieces", "late_tracks")
+    for keep in steps:
+        one = LabelOptions(**{k: k == keep for k in steps})
+        sc_one = score(label_trial(x, tmpl, rate_hz=trial.rate_hz, options=one).assignment, truth, x, ms)
+        assert sc_one.correct >= CORRECT_MIN and sc_one.false <= FALSE_MAX, f"{keep} alone: {sc_one}"
+    off = label_trial(x, tmpl, rate_hz=trial.rate_hz, options=LabelOptions(**{k: False for k in steps}))
     sc_off = score(off.assignment, truth, x, ms)
-    assert sc_off.correct < sc.correct, f"without segment matching: {sc_off}"
+    assert sc_off.correct < sc.correct, f"without any of {steps}: {sc_off}"
