@@ -541,8 +541,11 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
             gone = set(ids[short].tolist())
             head_of = {j: h for j, h in head_of.items() if h not in gone}
             ids, win = ids[~short], win[:, ~short]
-        if (pieces or short.any()) and ids.size >= 3:
+        if pieces:
             std, mean, _ = distance_std(win, max_samples=o.max_stat_frames)
+        elif short.any():
+            # Pairs of the tracks left: their statistics are the same sampled frames'.
+            std, mean = std[np.ix_(~short, ~short)], mean[np.ix_(~short, ~short)]
     if ids.size < 3:
         raise LabelingError(f"calibration window frames {w0}-{w1}: only {ids.size} tracks are present "
                             f"long enough (need at least 3)")
