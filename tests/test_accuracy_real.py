@@ -72,22 +72,20 @@ CASES = [
 ]
 
 
-def run_case(marker_set, template_source, trial_name, *, seed=0, fragmented=True, absent=(), seen=None):
+def run_case(marker_set, template_source, trial_name, *, seed=0, fragmented=True, absent=(), hidden=None):
     """Label a shared trial (labels hidden); ``absent``: markers removed from it first;
-    ``seen``: (marker, lo, hi), that marker kept only from fraction lo to hi of the frames."""
+    ``hidden``: (marker, lo, hi), that marker removed from fraction lo to hi of the frames."""
     ms = builtin_marker_set(marker_set)
     tmpl = _template(marker_set, template_source)
     trial = read_c3d(shared_path(trial_name))
     usable = ~trial.is_model_output
     pts = trial.points_mm[:, usable]
     col_marker = truth_markers([n for n, u in zip(trial.names, usable) if u], ms)
-    if seen is not None:
-        marker, lo, hi = seen
+    if hidden is not None:
+        marker, lo, hi = hidden
         n = pts.shape[0]
         pts = pts.copy()
-        cols = np.flatnonzero(col_marker == ms.index(marker))
-        pts[:int(lo * n), cols] = np.nan
-        pts[int(hi * n):, cols] = np.nan
+        pts[int(lo * n):int(hi * n), np.flatnonzero(col_marker == ms.index(marker))] = np.nan
     if absent:
         keep = ~np.isin(col_marker, [ms.index(m) for m in absent])
         pts, col_marker = pts[:, keep], col_marker[keep]
@@ -238,26 +236,30 @@ def test_real_trial_missing_a_marker_entirely(template_source, trial_name, absen
     assert sc.false == 0.0, msg
     assert sc.correct >= 0.97, msg
 
-# A marker seen in part of a real trial only: it fell off after 30 % of it, or was put on at 60 %
-# (template from another subject, fragmented). Left out of the calibration (under half the window)
-# it was an absent marker to the matching; see LabelOptions.min_coverage.
+# A marker seen in part of a real trial only: it fell off after 30 % of it, was put on at 60 %, or
+# was hidden from 20 % to 80 % (template from another subject, fragmented). Left out of the
+# calibration (under half the window) it was an absent marker to the matching; see
+# LabelOptions.min_coverage and merge_pieces. (trial, marker, hidden from, hidden to)
 PARTIAL_CASES = [
-    ("cmu_07_01.c3d", "RSHO", 0.0, 0.3),           # 84.4 % / 14.9 % before: the right arm shifted
-    ("cmu_07_12.c3d", "RSHO", 0.6, 1.0),           # 84.1 % / 14.9 % before: the same
-    ("cmu_16_07.c3d", "LFHD", 0.0, 0.3),           # 94.2 % / 7.5 % before: the head on head-model points
-    ("cmu_06_01_probable.c3d", "C7", 0.6, 1.0),    # 96.5 % / 2.5 % before: C7 on another point
-    ("cmu_16_07.c3d", "RWRA", 0.6, 1.0),           # 96.4 % / 3.6 % before: RWRA on RWRB, RWRB on RWRA's piece
-    ("cmu_06_01_probable.c3d", "RWRA", 0.0, 0.3),  # 96.7 % / 3.3 % before: RWRA on RFIN
+    ("cmu_07_01.c3d", "RSHO", 0.3, 1.0),           # 84.4 % / 14.9 % before: the right arm shifted
+    ("cmu_07_12.c3d", "RSHO", 0.0, 0.6),           # 84.1 % / 14.9 % before: the same
+    ("cmu_16_07.c3d", "LFHD", 0.3, 1.0),           # 94.2 % / 7.5 % before: the head on head-model points
+    ("cmu_06_01_probable.c3d", "C7", 0.0, 0.6),    # 96.5 % / 2.5 % before: C7 on another point
+    ("cmu_16_07.c3d", "RWRA", 0.0, 0.6),           # 96.4 % / 3.6 % before: RWRA on RWRB, RWRB on RWRA's piece
+    ("cmu_06_01_probable.c3d", "RWRA", 0.3, 1.0),  # 96.7 % / 3.3 % before: RWRA on RFIN
+    ("cmu_07_01.c3d", "RSHO", 0.2, 0.8),           # 84.2 % / 14.9 % before (two pieces of 20 %)
+    ("cmu_16_07.c3d", "LFHD", 0.2, 0.8),           # 93.9 % / 7.5 % before
+    ("cmu_06_01_probable.c3d", "C7", 0.2, 0.8),    # 96.5 % / 2.5 % before
 ]
 
 
 @pytest.mark.parametrize("trial_name, marker, lo, hi", PARTIAL_CASES,
-                         ids=[f"{t}-{m}-{lo:g}-{hi:g}" for t, m, lo, hi in PARTIAL_CASES])
+                         ids=[f"{t}-{m}-hidden-{lo:g}-{hi:g}" for t, m, lo, hi in PARTIAL_CASES])
 def test_real_trial_with_a_marker_seen_in_part_of_it(trial_name, marker, lo, hi):
     """A marker seen in part of the trial takes part in the calibration (a quarter of the window
-    is enough) and keeps its label; its neighbours keep theirs."""
-    sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, seen=(marker, lo, hi))
-    msg = (f"{trial_name} with {marker} seen from {lo:.0%} to {hi:.0%} of it: {sc}; false "
+    is enough, its pieces joined) and keeps its label; its neighbours keep theirs."""
+    sc, _ = run_case("cmu41", "cmu_02_05.c3d", trial_name, hidden=(marker, lo, hi))
+    msg = (f"{trial_name} with {marker} hidden from {lo:.0%} to {hi:.0%} of it: {sc}; false "
            f"{sc.per_marker_false}; missed {sc.per_marker_missed}")
     assert sc.correct >= CORRECT_MIN, msg
     assert sc.false <= FALSE_MAX, msg
