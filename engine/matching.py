@@ -247,6 +247,22 @@ class MatchOptions:
         this step in log scale (0.005 = 0.5 %), so that root hypotheses with
         nearly the same scale share their subtrees' segment matches; 0 keeps
         it exact.
+    scale_alternatives, scale_alt_rel, scale_alt_gain : bool, float, float
+        The subject's scale comes from the root's own fit and the size of the
+        whole point cloud (see :func:`_root_scales`). The best root
+        hypothesis is also solved at the root's and the cloud's scales where
+        they differ from that by more than *scale_alt_rel* (a ratio), and at
+        the scale its labeled limbs say; a labeling at another scale is kept
+        when its total is lower by *scale_alt_gain* (totals at scales 10 %
+        apart differ by up to ~30 either way on real trials, the same labels
+        or not; a wrong scale costs 45-200). A pelvis whose markers sit 1.35
+        times wider than the template's (markers on a belt or on soft
+        tissue) gave its scale to the whole body, and every limb took points
+        of the neighbouring segment to make up the length (synthetic walks:
+        25-54 % correct); pycgm_test_movement's 39 Plug-in Gait markers
+        alone: 23 % correct, its pelvis 1.31 times the built-in one's, its
+        limbs 0.92-1.1. A narrow pelvis in a small cloud (both scales low)
+        needs the limbs' scale.
     """
 
     rigid_tol_mm: float = 30.0
@@ -322,6 +338,9 @@ class MatchOptions:
     extra_std_mm: float = 3.0
     extra_rigid_mm: float = 15.0
     use_kdtree: bool = True
+    scale_alternatives: bool = True
+    scale_alt_rel: float = 1.08
+    scale_alt_gain: float = 40.0
 
 
 @dataclass
@@ -1452,7 +1471,59 @@ def _second_pass_wins(mt, template, first, second, opts) -> bool:
     return bool(t2 < t1 and kept)
 
 
-def _commit(mt, template, seg, res, state, root):
+def _root_scales(mt, template, seg, res, scale0):
+    """Subject scales to try below a root hypothesis, the usual one first.
+
+    The root's own scale says as much about marker placement as about the
+    subject (pelvis widths vary more than statures); the geometric mean with
+    the whole-cloud size ratio *scale0* is a steadier subject scale, unless
+    the two disagree by more than 1.3 (points that are not markers inflate
+    the cloud: the root's then). Where the root's, the cloud's and their
+    mean differ from the usual one by more than ``scale_alt_rel``, they are
+    alternatives (:attr:`MatchOptions.scale_alternatives`).
+    """
+    s_root = _root_scale(mt, template, seg, res.tracks)
+    if scale0 and abs(np.log(s_root / scale0)) < np.log(1.3):
+        first = float(np.sqrt(s_root * scale0))
+    else:
+        first = s_root
+    out = [first]
+    o = mt.o
+    if o.scale_alternatives and scale0:
+        lo, hi = o.scale_range
+        for alt in (scale0, s_root, float(np.sqrt(s_root * scale0))):
+            alt = float(np.clip(alt, lo, hi))
+            if all(abs(np.log(alt / s)) > np.log(o.scale_alt_rel) for s in out):
+                out.append(alt)
+    step = o.scale_step
+    if step > 0:
+        # On a grid: root hypotheses that differ in a marker or two then give their subtrees
+        # the same scale, and the segment matches below are shared (cached).
+        out = [float(np.exp(np.round(np.log(s) / step) * step)) for s in out]
+    return out
+
+
+def _posterior_scale(mt, template, mk, root_name):
+    """Median over the labeled segments but the root (three markers or more) of their
+    template shapes' scale in the trial, or None with fewer than three such segments."""
+    ms = template.marker_set
+    got = []
+    for seg in ms.segments:
+        if seg.name == root_name:
+            continue
+        tracks = {m: int(mk[m]) for m in ms.segment_indices(seg.name) if mk[m] >= 0}
+        if len(tracks) >= 3:
+            got.append(_root_scale(mt, template, seg, tracks))
+    got = [g for g in got if np.isfinite(g) and g > 0]
+    if len(got) < 3:
+        return None
+    lo, hi = mt.o.scale_range
+    return float(np.clip(np.median(got), lo, hi))
+
+
+def _commit(mt, template, seg, res, state, root, scale_to=None):
+    """The state with the segment's hypothesis *res* labeled (a root's: at the subject scale
+    *scale_to*, by default the first of :func:`_root_scales`)."""
     tm, tc, mk, scale = state
     tm, tc, mk = tm.copy(), tc.copy(), mk.copy()
     conf = 1.0 - np.exp(-max(res.margin, 0.0)) if np.isfinite(res.margin) else 1.0
@@ -1460,20 +1531,7 @@ def _commit(mt, template, seg, res, state, root):
         if mk[mkr] < 0 and tm[tr] < 0:
             mk[mkr], tm[tr], tc[tr] = tr, mkr, conf
     if root and res.tracks:
-        # The root's own scale says as much about marker placement as about the subject
-        # (pelvis widths vary more than statures); the geometric mean with the
-        # whole-cloud size ratio is a steadier subject scale.
-        s_root = _root_scale(mt, template, seg, res.tracks)
-        if scale and abs(np.log(s_root / scale)) < np.log(1.3):
-            scale = float(np.sqrt(s_root * scale))
-        else:
-            # The cloud's size is off (points that are not markers inflate it): trust the root.
-            scale = s_root
-        # On a grid (scale_step): root hypotheses that differ in a marker or two then give
-        # their subtrees the same scale, and the segment matches below are shared (cached).
-        step = mt.o.scale_step
-        if step > 0:
-            scale = float(np.exp(np.round(np.log(scale) / step) * step))
+        scale = scale_to if scale_to is not None else _root_scales(mt, template, seg, res, scale)[0]
     return tm, tc, mk, scale
 
 
@@ -1556,31 +1614,58 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
             return total < best[0]
         return budget == np.inf or total < budget
 
-    def run(candidates):
+    def run(candidates, scales_to=(None,)):
         nonlocal best
         for res in candidates:
-            total = res.score
-            if not beats(total):
+            if not beats(res.score):
                 continue
-            st = _commit(mt, template, seg, res, state, depth == 0)
-            segs = [res]
-            for child in _children_by_size(ms, seg_name):
-                limit = best[0] if best is not None else budget
-                bound = np.inf if limit == np.inf else limit - total
-                got = _solve(mt, template, child.name, st, depth + 1, bound)
-                if got is None:
-                    total = None
-                    break
-                c_total, st, c_segs = got
-                total += c_total
-                segs += c_segs
+            for scale_to in scales_to:
+                # A root hypothesis at another subject scale than the usual one must be clearly
+                # better: totals at scales 10 % apart differ by up to ~30 either way for the same
+                # labeling quality (see MatchOptions.scale_alt_gain).
+                pen = 0.0 if scale_to is None else mt.o.scale_alt_gain
+                total = res.score + pen
                 if not beats(total):
-                    total = None
                     break
-            if total is not None and beats(total):
-                best = (total, st, segs)
+                st = _commit(mt, template, seg, res, state, depth == 0, scale_to)
+                segs = [res]
+                for child in _children_by_size(ms, seg_name):
+                    limit = best[0] if best is not None else budget
+                    bound = np.inf if limit == np.inf else limit - total
+                    got = _solve(mt, template, child.name, st, depth + 1, bound)
+                    if got is None:
+                        total = None
+                        break
+                    c_total, st, c_segs = got
+                    total += c_total
+                    segs += c_segs
+                    if not beats(total):
+                        total = None
+                        break
+                if depth == 0 and log.isEnabledFor(logging.DEBUG):
+                    log.debug("root hypothesis %s at scale %.3f: %s", sorted(res.tracks.values()), st[3],
+                              "bounded" if total is None else f"{total - pen:.2f} (+{pen:.0f})")
+                if total is not None and beats(total):
+                    best = (total - pen, st, segs)
 
     run(results)
+    if best is not None and depth == 0 and mt.o.scale_alternatives and best[2][0].tracks:
+        # The best root hypothesis again at the other subject scales: the root's own and the
+        # cloud's where they disagree, and the one its labeled limbs say (the root's and the
+        # cloud's both off: a narrow pelvis in a small cloud).
+        root_res = best[2][0]
+        first, *alts = _root_scales(mt, template, seg, root_res, state[3])
+        s_post = _posterior_scale(mt, template, best[1][2], seg_name)
+        if s_post is not None:
+            step = mt.o.scale_step
+            if step > 0:
+                s_post = float(np.exp(np.round(np.log(s_post) / step) * step))
+            if all(abs(np.log(s_post / s)) > np.log(mt.o.scale_alt_rel) for s in [first, *alts]):
+                alts.append(s_post)
+        log.debug("root scale %.3f, the limbs' %s; alternatives %s", first,
+                  "none" if s_post is None else f"{s_post:.3f}", [round(a, 3) for a in alts])
+        if alts:
+            run([root_res], alts)
     if best is not None and depth > 0:
         # A child that found nothing may have lost its tracks to this segment: a marker they
         # share (a wrist marker absent from the window, the hand's finger marker taken for it).

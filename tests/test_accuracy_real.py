@@ -51,7 +51,7 @@ _PYCGM_STATIC = _xfail("measured 97.4 % correct, 1.8 % false, all of it LHEE: on
                        "that keeps the static's heel distances and moves with the foot to 2-5 mm, where the "
                        "file's own LHEE wanders 19 mm in the foot's frame and 65-112 mm from LANK (98 in the "
                        "static); see test_pycgm_heel_truth_is_not_on_the_foot")
-_PYCGM_BUILTIN = _xfail("measured 64.1 % correct, 33.3 % false: pelvis, thorax and arms right; the head takes "
+_PYCGM_BUILTIN = _xfail("measured 64.1 % correct, 33.0 % false: pelvis, thorax and arms right; the head takes "
                         "extra head markers, and both legs are matched shifted by one marker (KNE on TIB, TIB "
                         "on ANK, ANK on a foot-model marker) among 42 extra markers")
 
@@ -72,15 +72,19 @@ CASES = [
 ]
 
 
-def run_case(marker_set, template_source, trial_name, *, seed=0, fragmented=True, absent=(), hidden=None):
+def run_case(marker_set, template_source, trial_name, *, seed=0, fragmented=True, absent=(), hidden=None,
+             markers_only=False):
     """Label a shared trial (labels hidden); ``absent``: markers removed from it first;
-    ``hidden``: (marker, lo, hi), that marker removed from fraction lo to hi of the frames."""
+    ``hidden``: (marker, lo, hi), that marker removed from fraction lo to hi of the frames;
+    ``markers_only``: every point that is not one of the marker set's markers removed first."""
     ms = builtin_marker_set(marker_set)
     tmpl = _template(marker_set, template_source)
     trial = read_c3d(shared_path(trial_name))
     usable = ~trial.is_model_output
     pts = trial.points_mm[:, usable]
     col_marker = truth_markers([n for n, u in zip(trial.names, usable) if u], ms)
+    if markers_only:
+        pts, col_marker = pts[:, col_marker >= 0], col_marker[col_marker >= 0]
     if hidden is not None:
         marker, lo, hi = hidden
         n = pts.shape[0]
@@ -263,6 +267,23 @@ def test_real_trial_with_a_marker_seen_in_part_of_it(trial_name, marker, lo, hi)
            f"{sc.per_marker_false}; missed {sc.per_marker_missed}")
     assert sc.correct >= CORRECT_MIN, msg
     assert sc.false <= FALSE_MAX, msg
+
+
+def test_pycgm_plug_in_gait_markers_alone_with_the_builtin_template():
+    """pycgm_test_movement's 39 Plug-in Gait markers alone (its 42 extra markers and 5 ghosts
+    removed), labeled with the built-in template: this subject's pelvis markers sit 1.31 times
+    wider than the built-in pelvis's, its limbs 0.92-1.1 times as long, and the pelvis gave the
+    whole body its scale: 23.1 % correct, 61.5 % false (every limb shifted by a marker or two).
+    With the best root hypothesis also solved at the point cloud's scale (kept when clearly
+    better: MatchOptions.scale_alternatives), 89.7 % / 2.6 %: what is left is RTIB, 117 mm
+    below RKNE where the built-in template has it 270 mm below (PiG's lower third of the
+    shank), on RANK, RANK unlabeled, and RFHD and RBHD unlabeled (this subject's head markers
+    are 91 mm apart across, the built-in head's 144)."""
+    sc, res = run_case("pig", "builtin", "pycgm_test_movement.c3d", markers_only=True)
+    msg = f"{sc}; scale {res.info['scale']:.3f}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
+    assert sc.correct >= 0.89, msg
+    assert sc.false <= 0.03, msg
+    assert set(sc.per_marker_false) <= {"RTIB", "RANK", "RFHD", "RBHD"}, msg
 
 
 def test_elimination_needs_a_track_as_steady_as_the_segment():

@@ -258,3 +258,37 @@ def test_elimination_gives_a_contested_track_to_the_segment_whose_template_place
     res = label_trial(x, builtin_template("pig"), rate_hz=tr.rate_hz)
     sc = score(res.assignment, truth, x, ms)
     assert sc.false == 0.0 and sc.correct >= 0.995, f"{sc}; missed {sc.per_marker_missed}"
+
+
+def _pelvis_spread(points_mm, ms, factor):
+    """The pelvis markers moved away from (factor > 1) or towards their centroid in every
+    frame: a rigid pelvis of another shape (markers on a belt or on soft tissue, a narrow
+    pelvis), the rest of the body unchanged."""
+    p = np.array(points_mm, dtype=float)
+    pel = [ms.index(m) for m in ms.segment("pelvis").markers]
+    c = p[:, pel].mean(axis=1, keepdims=True)
+    p[:, pel] = c + factor * (p[:, pel] - c)
+    return p
+
+
+@pytest.mark.parametrize("marker_set, spread, seed", [
+    ("pig", 1.35, 0),     # before: 33.5 % correct, 51.1 % false (subject scale 1.37)
+    ("pig", 0.75, 2),     # before: 79.4 % / 10.3 % (0.80)
+    ("cmu41", 1.4, 0),    # before: 24.6 % / 58.3 % (1.39)
+    ("cmu41", 0.7, 0),    # before: 68.5 % / 19.5 % (0.77)
+])
+def test_pelvis_wider_or_narrower_than_the_template_keeps_the_body_scale(marker_set, spread, seed):
+    """The subject's scale came from the pelvis (with the size of the point cloud): a pelvis
+    whose markers sit 1.35 times wider than the template's gave the whole body its size, and
+    every limb took points of its neighbours to make up the length. The best root hypothesis
+    is now also solved at the cloud's scale, the root's, and the one its labeled limbs say,
+    and kept there when clearly better (MatchOptions.scale_alternatives; all four cases fail
+    without it)."""
+    tr = _trial(seed, motion="walk", marker_set=marker_set)
+    ms = builtin_marker_set(marker_set)
+    p = _pelvis_spread(tr.points_mm, ms, spread)
+    x, truth = unlabeled_input(p, np.arange(ms.n_markers), rate_hz=tr.rate_hz, seed=seed)
+    res = label_trial(x, builtin_template(marker_set), rate_hz=tr.rate_hz)
+    sc = score(res.assignment, truth, x, ms)
+    assert sc.correct >= 0.995, f"{sc}; scale {res.info['scale']:.3f}; false {sc.per_marker_false}"
+    assert sc.false <= 0.001, f"{sc}; scale {res.info['scale']:.3f}; false {sc.per_marker_false}"
