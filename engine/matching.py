@@ -262,7 +262,8 @@ class MatchOptions:
         25-54 % correct); pycgm_test_movement's 39 Plug-in Gait markers
         alone: 23 % correct, its pelvis 1.31 times the built-in one's, its
         limbs 0.92-1.1. A narrow pelvis in a small cloud (both scales low)
-        needs the limbs' scale.
+        needs the limbs' scale. The second pass (absent markers) tries them
+        only where one won the first pass.
     """
 
     rigid_tol_mm: float = 30.0
@@ -461,6 +462,8 @@ class _Matcher:
         self._unlabeled_mask = None   # (n_tracks,) bool: tracks unlabeled in the current match
         self.missing_cover = None     # (n_tracks,) fraction of the window a track is not seen
         self.absent_pass = False      # any one marker of a segment may be absent (see match_articulated)
+        self.try_scale_alts = True    # solve the best root hypothesis at other subject scales too
+        self.scale_alt_won = False    # ... and one of them won (see MatchOptions.scale_alternatives)
         self._turn = None             # (context rotations, template relative rotation): see _turn_costs
         self._template_turns = {}     # (segment, context) -> _template_turn
 
@@ -1379,8 +1382,11 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
         # a segment allowed absent; see _second_pass_wins for which labeling is kept.
         shape_weight = mt.shape_weight
         mt.shape_weight, mt.absent_pass = opts.shape_weight, True
+        # Other subject scales are tried again only where one won the first pass (they cost a
+        # subtree solve each, and lose the second pass where they lost the first).
+        mt.try_scale_alts = mt.scale_alt_won
         got = _solve(mt, template, ms.root.name, state0, 0)
-        mt.absent_pass = False
+        mt.absent_pass, mt.try_scale_alts = False, True
         log.debug("articulated matching: first pass %.2f, second pass (absent markers) %s", total,
                   "none" if got is None else f"{got[0]:.2f}")
         if got is not None:
@@ -1649,7 +1655,7 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
                     best = (total - pen, st, segs)
 
     run(results)
-    if best is not None and depth == 0 and mt.o.scale_alternatives and best[2][0].tracks:
+    if best is not None and depth == 0 and mt.try_scale_alts and mt.o.scale_alternatives and best[2][0].tracks:
         # The best root hypothesis again at the other subject scales: the root's own and the
         # cloud's where they disagree, and the one its labeled limbs say (the root's and the
         # cloud's both off: a narrow pelvis in a small cloud).
@@ -1666,6 +1672,7 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
                   "none" if s_post is None else f"{s_post:.3f}", [round(a, 3) for a in alts])
         if alts:
             run([root_res], alts)
+        mt.scale_alt_won = best[1][3] != first
     if best is not None and depth > 0:
         # A child that found nothing may have lost its tracks to this segment: a marker they
         # share (a wrist marker absent from the window, the hand's finger marker taken for it).
