@@ -1501,12 +1501,14 @@ def _root_scales(mt, template, seg, res, scale0):
             alt = float(np.clip(alt, lo, hi))
             if all(abs(np.log(alt / s)) > np.log(o.scale_alt_rel) for s in out):
                 out.append(alt)
-    step = o.scale_step
-    if step > 0:
-        # On a grid: root hypotheses that differ in a marker or two then give their subtrees
-        # the same scale, and the segment matches below are shared (cached).
-        out = [float(np.exp(np.round(np.log(s) / step) * step)) for s in out]
-    return out
+    return [_on_scale_grid(s, o.scale_step) for s in out]
+
+
+def _on_scale_grid(scale, step):
+    """*scale* rounded to *step* in log scale (0: as it is). On a grid, root hypotheses that
+    differ in a marker or two give their subtrees the same scale, and the segment matches
+    below are shared (cached)."""
+    return float(np.exp(np.round(np.log(scale) / step) * step)) if step > 0 else float(scale)
 
 
 def _posterior_scale(mt, template, mk, root_name):
@@ -1663,9 +1665,7 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
         first, *alts = _root_scales(mt, template, seg, root_res, state[3])
         s_post = _posterior_scale(mt, template, best[1][2], seg_name)
         if s_post is not None:
-            step = mt.o.scale_step
-            if step > 0:
-                s_post = float(np.exp(np.round(np.log(s_post) / step) * step))
+            s_post = _on_scale_grid(s_post, mt.o.scale_step)
             if all(abs(np.log(s_post / s)) > np.log(mt.o.scale_alt_rel) for s in [first, *alts]):
                 alts.append(s_post)
         log.debug("root scale %.3f, the limbs' %s; alternatives %s", first,
