@@ -72,7 +72,14 @@ class MatchOptions:
         A distance is also compatible when within this many mm (scaled;
         doubled for variable markers) of the template's, whatever the ratio.
     scale_range : tuple of float
-        Plausible subject/template scale ratios (root search).
+        Plausible subject/template scale ratios (root search). The built-in
+        templates are those of a subject of about 1.9 m at scale 1: from
+        0.45, a child of 0.9 m is in range (from 0.65, children under 1.25 m
+        were labeled at a clipped scale: synthetic walks of 1.1 m, 0-90 %
+        correct).
+    scale_small, scale_small_rel : float
+        Scales under *scale_small* are searched only down to the cloud's
+        size ratio divided by *scale_small_rel*.
     shape_weight, shape_weight_min : float
         Relative shape residual that costs one unit of score, at most and at
         least: the root's own fit sets it in between (a template of the same
@@ -274,7 +281,9 @@ class MatchOptions:
     root_ratio_tol_internal: float = 1.6
     short_mm: float = 70.0
     abs_tol_mm: float = 40.0
-    scale_range: tuple = (0.65, 1.5)
+    scale_range: tuple = (0.45, 1.5)
+    scale_small: float = 0.65
+    scale_small_rel: float = 1.3
     shape_weight: float = 0.05
     shape_weight_min: float = 0.015
     variable_weight: float = 0.05
@@ -1349,6 +1358,16 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     for name, a in (("std_mm", std_mm), ("mean_mm", mean_mm)):
         if np.shape(a) != (n_tr, n_tr):
             raise ValueError(f"{name}: expected shape ({n_tr}, {n_tr}), got {np.shape(a)}")
+    # A first scale estimate from the size of the whole cloud bounds the root search;
+    # the root's own fit then refines it.
+    scale0 = cloud_size_mm(x) / template.size_mm if template.size_mm > 0 else np.nan
+    lo, hi = opts.scale_range
+    if lo < opts.scale_small:
+        # A child's scale only where the cloud is a child's too (else a hand or head that
+        # has the pelvis's shape at half the size may win: cmu_16_07 without LFWT, built-in
+        # template, matched at 0.50 with its cloud at 0.80: nothing right).
+        lo = max(lo, min(opts.scale_small, scale0 / opts.scale_small_rel)) if np.isfinite(scale0) else opts.scale_small
+        opts = replace(opts, scale_range=(lo, hi))
     mt = _Matcher(template, x, np.asarray(std_mm, float), np.asarray(mean_mm, float), opts, cluster_labels)
     if coverage is not None:
         cov = np.asarray(coverage, dtype=float)
@@ -1356,9 +1375,6 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
             raise ValueError(f"coverage: expected shape ({n_tr},), got {cov.shape}")
         mt.missing_cover = 1.0 - np.clip(cov, 0.0, 1.0)
     ms = template.marker_set
-    # A first scale estimate from the size of the whole cloud bounds the root search;
-    # the root's own fit then refines it.
-    scale0 = cloud_size_mm(x) / template.size_mm if template.size_mm > 0 else np.nan
     scale0 = float(np.clip(scale0, *opts.scale_range)) if np.isfinite(scale0) else None
     mt.scale0 = scale0
     state = (np.full(n_tr, -1), np.zeros(n_tr), np.full(ms.n_markers, -1), scale0)

@@ -292,3 +292,20 @@ def test_pelvis_wider_or_narrower_than_the_template_keeps_the_body_scale(marker_
     sc = score(res.assignment, truth, x, ms)
     assert sc.correct >= 0.995, f"{sc}; scale {res.info['scale']:.3f}; false {sc.per_marker_false}"
     assert sc.false <= 0.001, f"{sc}; scale {res.info['scale']:.3f}; false {sc.per_marker_false}"
+
+
+@pytest.mark.parametrize("marker_set, height_m, seed", [
+    ("cmu41", 1.1, 0),    # before: 0.0 % correct, 87.7 % false (scale clipped at 0.65)
+    ("pig", 0.9, 0),      # before: 0.0 % / 69.4 %
+])
+def test_child_is_labeled_with_the_builtin_template(marker_set, height_m, seed):
+    """A child against the built-in templates (about 1.9 m at scale 1): the subject scale was
+    bounded below at 0.65, so children under about 1.25 m were matched at a scale too large
+    and every limb took its neighbour's points; now at 0.45 (MatchOptions.scale_range)."""
+    tr = _trial(seed, motion="walk", marker_set=marker_set, height_m=height_m)
+    ms = builtin_marker_set(marker_set)
+    x, truth = unlabeled_input(tr.points_mm, np.arange(ms.n_markers), rate_hz=tr.rate_hz, seed=seed)
+    res = label_trial(x, builtin_template(marker_set), rate_hz=tr.rate_hz)
+    sc = score(res.assignment, truth, x, ms)
+    assert sc.correct >= 0.995, f"{sc}; scale {res.info['scale']:.3f}; false {sc.per_marker_false}"
+    assert sc.false <= 0.001, f"{sc}; scale {res.info['scale']:.3f}; false {sc.per_marker_false}"
