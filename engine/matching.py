@@ -269,8 +269,10 @@ class MatchOptions:
         25-54 % correct); pycgm_test_movement's 39 Plug-in Gait markers
         alone: 23 % correct, its pelvis 1.31 times the built-in one's, its
         limbs 0.92-1.1. A narrow pelvis in a small cloud (both scales low)
-        needs the limbs' scale. The second pass (absent markers) tries them
-        only where one won the first pass.
+        needs the limbs' scale. They are tried only where the labeling at the
+        usual scale leaves a marker out or fits a segment over *poor_score*
+        (a chain of limbs matched at the wrong scale runs out of points), and
+        in the second pass (absent markers) only where one won the first.
     """
 
     rigid_tol_mm: float = 30.0
@@ -1673,10 +1675,13 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
                     best = (total - pen, st, segs)
 
     run(results)
-    if best is not None and depth == 0 and mt.try_scale_alts and mt.o.scale_alternatives and best[2][0].tracks:
-        # The best root hypothesis again at the other subject scales: the root's own and the
-        # cloud's where they disagree, and the one its labeled limbs say (the root's and the
-        # cloud's both off: a narrow pelvis in a small cloud).
+    if (best is not None and depth == 0 and mt.try_scale_alts and mt.o.scale_alternatives and best[2][0].tracks
+            and ((template.present & (best[1][2] < 0)).any() or any(sg.score > mt.o.poor_score for sg in best[2]))):
+        # The best root hypothesis again at the other subject scales, where its labeling leaves
+        # a marker out or fits a segment poorly (a chain of limbs matched at the wrong scale
+        # runs out of points): the root's own and the cloud's where they disagree, and the one
+        # its labeled limbs say (the root's and the cloud's both off: a narrow pelvis in a
+        # small cloud).
         root_res = best[2][0]
         first, *alts = _root_scales(mt, template, seg, root_res, state[3])
         s_post = _posterior_scale(mt, template, best[1][2], seg_name)
