@@ -1382,13 +1382,12 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     state = (np.full(n_tr, -1), np.zeros(n_tr), np.full(ms.n_markers, -1), scale0)
     state0 = state
     total, state, segs = _solve(mt, template, ms.root.name, state0, 0)
-    left_out = template.present & (state[2] < 0)
+    left_out, poor = _unsettled(template, state[2], segs, opts.poor_score)
     log.debug("articulated matching: first pass leaves out %s", [ms.markers[m] for m in np.flatnonzero(left_out)])
     # A segment that labels all its markers but fits very badly may have put points in an
     # absent marker's place: a head without RFHD matched on four points of a head model
     # rigid with it (cmu_16_07), which fit the template worse than the three head markers
     # and RFHD left out, but leave no marker out to say so.
-    poor = [sg.name for sg in segs if sg.score > opts.poor_score]
     log.debug("articulated matching: first pass segments scoring over %.0f: %s", opts.poor_score, poor)
     if opts.absent_pass and (left_out.any() or poor):
         # A marker found no track (a bony one, or a variable one at the end of a chain of
@@ -1431,6 +1430,12 @@ def match_articulated(template: Template, samples_mm: np.ndarray, std_mm: np.nda
     log.debug("articulated matching: total score %.2f", total)
     return ArticulatedMatch(track_marker=tm, track_confidence=tc, segments=segs, scale=scale or 1.0,
                             score=float(total))
+
+
+def _unsettled(template, mk, segs, poor_score):
+    """What a labeling leaves unsettled: the template markers it leaves out ((n_markers,) bool)
+    and the names of the segments scoring over *poor_score*."""
+    return template.present & (mk < 0), [sg.name for sg in segs if sg.score > poor_score]
 
 
 def _restore_first_pass(template, first, second):
@@ -1675,8 +1680,9 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
                     best = (total - pen, st, segs)
 
     run(results)
-    if (best is not None and depth == 0 and mt.try_scale_alts and mt.o.scale_alternatives and best[2][0].tracks
-            and ((template.present & (best[1][2] < 0)).any() or any(sg.score > mt.o.poor_score for sg in best[2]))):
+    unsettled = (best is not None and depth == 0 and mt.try_scale_alts and mt.o.scale_alternatives
+                 and bool(best[2][0].tracks) and _unsettled(template, best[1][2], best[2], mt.o.poor_score))
+    if unsettled and (unsettled[0].any() or unsettled[1]):
         # The best root hypothesis again at the other subject scales, where its labeling leaves
         # a marker out or fits a segment poorly (a chain of limbs matched at the wrong scale
         # runs out of points): the root's own and the cloud's where they disagree, and the one
