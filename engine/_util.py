@@ -64,3 +64,23 @@ def nan_mean_std(x, axis: int = 0):
         mu = x0.sum(axis=axis) / cnt
         sd = np.sqrt(np.where(seen, (x0 - np.expand_dims(mu, axis)) ** 2, 0.0).sum(axis=axis) / cnt)
     return mu, sd, cnt
+
+
+def nanmean(x, axis: int = 0):
+    """``np.nanmean(x, axis=axis)`` with the same sums (so the same values), without its
+    checks and warnings (a few times faster on the engine's small arrays); all-NaN slices
+    give NaN, silently."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=float)
+    miss = np.isnan(x)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(miss, 0.0, x).sum(axis=axis) / (~miss).sum(axis=axis)
+
+
+def nansum(x, axis: int = 0):
+    """``np.nansum(x, axis=axis)`` (NaN counts as zero), the same sums without its checks."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=float)
+    return np.where(np.isnan(x), 0.0, x).sum(axis=axis)

@@ -201,6 +201,67 @@ def _direct_fits(p, frags: Fragments, partners, start_times, max_gap, n_partners
     return _DirectFits(index, pred, rms, fitted, pq, valid & ~covers)
 
 
+#: Fragment ends whose partner distances _end_partners measures in one batch (bounds its
+#: temporaries to a few MB).
+_END_BATCH = 64
+
+
+def _end_partners(p, frags: Fragments, n_frames, hist, n_partners, partner_std_mm) -> dict:
+    """stitch_fragments' partners of every fragment that ends before the trial's end.
+
+    For fragment k ending at frame t0: the columns seen at t0 whose distance to k's point
+    had the lowest std over the last *hist* frames of k (at most n_partners of them, those
+    within max(partner_std_mm, the third lowest std)); at least three, else k has none.
+    Returns dict k -> (partner fragment ids, their columns, mean std of their distances).
+    The distances of a batch of ends are measured at once (padded with missing points,
+    which the sums skip), the choice made per end.
+    """
+    idm = frags.id_map
+    ends = np.flatnonzero(frags.stop < n_frames)
+    partners: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+    if ends.size == 0:
+        return partners
+    t0s = frags.stop[ends] - 1
+    los = np.maximum(frags.start[ends], t0s - hist + 1)
+    cols_k = frags.column[ends]
+    n_cols = p.shape[1]
+    flat = p.reshape(-1, 3)
+    alive = []
+    for t0, ck in zip(t0s.tolist(), cols_k.tolist()):
+        ca = np.flatnonzero(idm[t0] >= 0)
+        alive.append(ca[ca != ck])
+    n_alive = np.array([a.size for a in alive])
+    todo = np.flatnonzero(n_alive >= 3)
+    for b0 in range(0, todo.size, _END_BATCH):
+        rows = todo[b0:b0 + _END_BATCH]
+        width = int(n_alive[rows].max())
+        cols = np.full((rows.size, width), -1)
+        for i, e in enumerate(rows.tolist()):
+            cols[i, :n_alive[e]] = alive[e]
+        span = t0s[rows] - los[rows] + 1
+        fr = los[rows, None] + np.arange(int(span.max()))[None]                   # (B, H)
+        fr_ok = fr <= t0s[rows, None]
+        fr = np.where(fr_ok, fr, t0s[rows, None])
+        # np.take of flat indices: several times faster than p[fr, cols] on these shapes.
+        x = np.take(flat, fr[:, :, None] * n_cols + np.maximum(cols, 0)[:, None, :], axis=0)   # (B, H, C, 3)
+        x -= np.take(flat, fr * n_cols + cols_k[rows, None], axis=0)[:, :, None]
+        d = np.sqrt(np.einsum("bfci,bfci->bfc", x, x))
+        d[~fr_ok[:, :, None] | (cols < 0)[:, None, :]] = np.nan
+        _, sds, cnts = nan_mean_std(d, axis=1)                                     # (B, C)
+        for i, e in enumerate(rows.tolist()):
+            n_c = n_alive[e]
+            sd = np.where(cnts[i, :n_c] >= min(3, span[i]), sds[i, :n_c], np.inf)
+            order = np.argsort(sd)[:n_partners]
+            third = min(2, sd.size - 1)
+            order = order[sd[order] <= max(partner_std_mm, np.partition(sd, third)[third])]
+            if order.size < 3:
+                continue
+            k = int(ends[e])
+            pc = alive[e][order]
+            partners[k] = (idm[t0s[e], pc].astype(int), pc, float(np.mean(sd[order])))
+    return partners
+
+
 def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float, max_gap_s: float = 0.5,
                      gate_mm: float = 20.0, history_s: float = 0.5, n_partners: int = 6,
                      partner_std_mm: float = 8.0) -> np.ndarray:
@@ -235,26 +296,8 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
     # Fragment id per frame, as a dense (n_frames, n_columns) map.
     idm = frags.id_map
     # For each fragment that ends before the trial end, its partners at the end.
-    ends = np.flatnonzero(frags.stop < n_frames)
-    partners: dict[int, tuple[np.ndarray, np.ndarray, float]] = {}
+    partners = _end_partners(p, frags, n_frames, hist, n_partners, partner_std_mm)
     starts_l, stops_l, cols_l = frags.start.tolist(), frags.stop.tolist(), frags.column.tolist()
-    for k in ends.tolist():
-        t0 = stops_l[k] - 1
-        lo = max(starts_l[k], t0 - hist + 1)
-        cols_alive = np.flatnonzero(idm[t0] >= 0)
-        cols_alive = cols_alive[cols_alive != cols_l[k]]
-        if cols_alive.size < 3:
-            continue
-        diff = p[lo:t0 + 1, cols_alive]
-        diff -= p[lo:t0 + 1, cols_l[k]][:, None]
-        _, sd, cnt = nan_mean_std(np.sqrt(np.einsum("fci,fci->fc", diff, diff)), axis=0)
-        sd = np.where(cnt >= min(3, t0 - lo + 1), sd, np.inf)
-        order = np.argsort(sd)[:n_partners]
-        third = min(2, sd.size - 1)
-        order = order[sd[order] <= max(partner_std_mm, np.partition(sd, third)[third])]
-        if order.size < 3:
-            continue
-        partners[k] = (idm[t0, cols_alive[order]].astype(int), cols_alive[order], float(np.mean(sd[order])))
 
     # Process fragment starts in time order; dormant = ended tracks awaiting a continuation.
     starts = np.argsort(frags.start, kind="stable")
@@ -443,6 +486,9 @@ _EXACT_MOTION_RATIO = 0.2
 #: Frames on which computed_tracks screens a group's equal distances before all of them.
 _SCREEN_FRAMES = 24
 
+#: Groups computed_tracks screens at once (temporaries of a few MB).
+_SCREEN_BATCH_GROUPS = 256
+
 
 def _equal_distance_ends(q, o, ro, members, size, strict_mm):
     """The members of each group at equal distances from o in every frame of ro.
@@ -492,6 +538,55 @@ def _equal_distance_ends(q, o, ro, members, size, strict_mm):
         mem = np.flatnonzero(inside[gi] & (n_same[gi] >= 3))
         if mem.size >= 3:
             out.append((cols[loc[gi, mem]], dd[:, loc[gi, mem]]))
+    return out
+
+
+def _screen_equal_distances(q, seen, items, strict_mm):
+    """Which common points of :func:`_near_equal_groups` may have a group that
+    :func:`_equal_distance_ends` finds: its screen (three members whose distances from o
+    each differ from two others' by under tau in every probe frame) for all of them at once.
+
+    q : (f, n, 3) sampled frames; seen : (f, n) bool; items : list of (o, members, size).
+    Returns (len(items),) bool; False only where _equal_distance_ends would return nothing
+    (its screen alone rejects every group), so that it need not be called.
+    """
+    if not items:
+        return np.zeros(0, dtype=bool)
+    width = items[0][1].shape[1]
+    os_ = np.concatenate([np.full(len(sz), o) for o, _, sz in items])           # (G,)
+    members = np.concatenate([m for _, m, _ in items])                          # (G, S)
+    size = np.concatenate([sz for _, _, sz in items])
+    owner = np.concatenate([np.full(len(sz), i) for i, (_, _, sz) in enumerate(items)])
+    # Probe frames as linspace over the frames where o is seen (the rounding may repeat a
+    # probe frame where _equal_distance_ends' unique does not: harmless).
+    sv = seen[:, [o for o, _, _ in items]].T                                    # (I, f)
+    n_ro = sv.sum(axis=1)
+    unseen = n_ro == 0                        # (cannot happen: o has candidates seen with it)
+    n_pr = np.minimum(n_ro, _SCREEN_FRAMES)
+    k = np.arange(_SCREEN_FRAMES)[None]
+    step = (n_ro - 1) / np.maximum(n_pr - 1, 1)
+    last = np.maximum(n_ro - 1, 0)[:, None]
+    pos = np.where(k < n_pr[:, None] - 1, np.minimum((k * step[:, None]).round(), last), last).astype(int)
+    _, seen_f = np.nonzero(sv)                                                  # by item, then frame
+    first = np.concatenate([[0], np.cumsum(n_ro)[:-1]])
+    rp_items = seen_f[np.minimum(first[:, None] + pos, max(seen_f.size - 1, 0))] if seen_f.size else \
+        np.zeros(pos.shape, dtype=int)
+    rp = rp_items[owner]                                                        # (G, F)
+    tau = ((0.1 + strict_mm * np.sqrt(n_ro)) * (1.0 + 1e-9))[owner]
+    n = q.shape[1]
+    flat = np.ascontiguousarray(q).reshape(-1, 3)
+    dp = np.linalg.norm(np.take(flat, rp[:, :, None] * n + members[:, None, :], axis=0)
+                        - np.take(flat, rp * n + os_[:, None], axis=0)[:, :, None], axis=-1)   # (G, F, S)
+    slot = np.arange(width)
+    inside = slot[None] < size[:, None]
+    with np.errstate(invalid="ignore"):
+        off = (np.abs(dp[:, :, :, None] - dp[:, :, None, :]) >= tau[:, None, None, None]).any(axis=1)   # (G, S, S)
+    possible = ~off & inside[:, :, None] & inside[:, None, :]
+    possible[:, slot, slot] = False
+    group_ok = (possible.sum(axis=2) >= 2).sum(axis=1) >= 3
+    out = np.zeros(len(items), dtype=bool)
+    out[owner[group_ok]] = True
+    out[unseen] = True
     return out
 
 
@@ -592,14 +687,38 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # equal-distance test is exact, so that few frames do.
     need = min(min_count, max(2, q.shape[0] // 20))
     mean_d = np.where(np.isnan(mean), np.inf, mean)
-    for o, members, size in _near_equal_groups(st.count_, mean_d, need):
+    items = list(_near_equal_groups(st.count_, mean_d, need))
+
+    def unflagged_groups(o, members, size):
         if flagged[o]:
             # A group of flagged points around a flagged one can flag nothing new.
             inside = np.arange(members.shape[1])[None] < size[:, None]
             new = (~flagged[members] & inside).any(axis=1)
-            if not new.any():
-                continue
-            members, size = members[new], size[new]
+            return members[new], size[new]
+        return members, size
+
+    # The screen of _equal_distance_ends, made for the next items at once (most common
+    # points have no group that passes it). Flags only grow, so an item screened with the
+    # groups it has now is screened with a superset of those it has when its turn comes:
+    # a rejection then still holds.
+    may: dict[int, bool] = {}
+    for i, (o, members, size) in enumerate(items):
+        members, size = unflagged_groups(o, members, size)
+        if size.size == 0:
+            continue
+        if i not in may:
+            batch, n_groups = [], 0
+            for j in range(i, len(items)):
+                if n_groups >= _SCREEN_BATCH_GROUPS:
+                    break
+                mj, sj = (members, size) if j == i else unflagged_groups(*items[j])
+                if sj.size:
+                    batch.append((j, (items[j][0], mj, sj)))
+                    n_groups += sj.size
+            may.update(zip([j for j, _ in batch],
+                           _screen_equal_distances(q, seen, [it for _, it in batch], strict_mm).tolist()))
+        if not may.get(i, True):
+            continue
         ro = np.flatnonzero(seen[:, o])
         for ends, d_ends in _equal_distance_ends(q, o, ro, members, size, strict_mm):
             flagged[ends] = True

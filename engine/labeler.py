@@ -630,7 +630,8 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     assignment, labeled points and model it was made from (``"assign"``,
     ``"lab"``, ``"pred"``, ``"model"``), for :func:`_sample_confidence` to
     reuse. ``start``: the caller's ``(assign, lab)`` of these very labels
-    (``_assignment`` and ``_gather`` of them), used for the first round.
+    (``_assignment`` and ``_gather`` of them), or ``(assign, lab, pred)`` with
+    ``pred = model.predict(lab)``, used for the first round.
     """
     o = options
     n_frames = points.shape[0]
@@ -643,12 +644,18 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     lab_prev = pred = None
     for it in range(o.max_iter):
         if it == 0 and start is not None:
-            assign, lab_now = start
+            assign, lab_now = start[:2]
+            pred = start[2] if len(start) > 2 else None
         else:
             assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
             lab_now = _gather(points, assign)
-        # Only predictions whose partners changed since the last round are made again.
-        pred = model.predict(lab_now) if pred is None else model.predict_update(lab_now, lab_prev, pred)
+        if it == 0 and pred is not None:
+            pass                                   # the caller's prediction of these labels
+        elif pred is None:
+            pred = model.predict(lab_now)
+        else:
+            # Only predictions whose partners changed since the last round are made again.
+            pred = model.predict_update(lab_now, lab_prev, pred)
         lab_prev = lab_now
         if last is not None:
             last.update(assign=assign, lab=lab_now, pred=pred, model=model)
@@ -950,26 +957,27 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
         timings["labeling"] = time.perf_counter() - t
         return _result(template, cal, assign, conf, method, timings, n_frames, n_cols, frags, tpts, n_dup,
                        computed)
-    lab = _gather(p, assign)
     fb = _template_fallback(template, cal.match.scale)
-    model = SubjectModel.fit(lab, fallback=fb, max_frames=o.model_frames)
     smp = _Samples(p, frags)
     last: dict = {}
+
+    def refit_and_assign(assign, frag_label, frag_conf):
+        # The model's prediction of the labels it is fit on is the first round's.
+        lab = _gather(p, assign)
+        model, pred = SubjectModel.fit_predict(lab, fallback=fb, max_frames=o.model_frames)
+        return (model,) + _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp, last,
+                                            start=(assign, lab, pred))
+
     before = set(np.unique(frag_label[frag_label >= 0]).tolist())
-    frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp, last,
-                                              start=(assign, lab))
+    model, frag_label, frag_conf = refit_and_assign(assign, frag_label, frag_conf)
     if set(np.unique(frag_label[frag_label >= 0]).tolist()) - before:
         # Markers first seen outside the calibration: refit on everything labeled, one more pass.
-        assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
-        model = SubjectModel.fit(_gather(p, assign), fallback=fb, max_frames=o.model_frames)
-        frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp,
-                                                  last)
+        model, frag_label, frag_conf = refit_and_assign(
+            _assignment(frags, frag_label, frag_conf, n_frames, n_markers), frag_label, frag_conf)
     if o.assign_segments and _assign_segments(p, frags, frag_label, frag_conf, template, o):
         # Whole segments found again: the subject model follows them from there.
-        assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
-        model = SubjectModel.fit(_gather(p, assign), fallback=fb, max_frames=o.model_frames)
-        frag_label, frag_conf = _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp,
-                                                  last)
+        model, frag_label, frag_conf = refit_and_assign(
+            _assignment(frags, frag_label, frag_conf, n_frames, n_markers), frag_label, frag_conf)
     assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
     conf = _sample_confidence(p, assign, frag_conf, frags, model, o, last)
     timings["labeling"] = time.perf_counter() - t

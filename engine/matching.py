@@ -39,7 +39,7 @@ from dataclasses import dataclass, replace, field
 
 import numpy as np
 
-from ._util import nanmedian, quiet_nan
+from ._util import nanmean, nanmedian, nansum, quiet_nan
 
 from .kdtree import LocalKDTree
 from .markersets import mirror_name
@@ -542,8 +542,8 @@ class _Matcher:
         pred = apply_transform(r, t, s, shape)                       # (H, n_s, k, 3)
         e = np.linalg.norm(pred - x, axis=-1) / np.maximum(s * size, 1e-6)[..., None]
         with np.errstate(invalid="ignore"):
-            rel = np.nanmean(np.minimum(e, 1.0), axis=1)             # (H, k) per-marker relative residual
-        shape_cost = np.nansum(rel * weights, axis=1) / self.shape_weight
+            rel = nanmean(np.minimum(e, 1.0), axis=1)             # (H, k) per-marker relative residual
+        shape_cost = nansum(rel * weights, axis=1) / self.shape_weight
         shape_cost = np.where(np.isnan(rel).all(axis=1), np.inf, shape_cost)
         side = np.zeros(h)
         if parent_c is not None and sm.side_mean_mm is not None:
@@ -559,8 +559,8 @@ class _Matcher:
                                 o.relative_spread * np.abs(mu0)) * sc
                 z2 = ((c - mu0 * sc) / sd) ** 2
                 with np.errstate(invalid="ignore"):
-                    v = np.nanmean(_rho(z2), axis=1)                 # (H, k)
-                side = np.nansum(np.where(ok, v, 0.0) * weights, axis=1)
+                    v = nanmean(_rho(z2), axis=1)                 # (H, k)
+                side = nansum(np.where(ok, v, 0.0) * weights, axis=1)
         return shape_cost, side, (r, t, s)
 
     def _order_reference(self, seg_name, marker_track):
@@ -627,7 +627,7 @@ class _Matcher:
                 dmin[:, f] = np.where(np.isnan(q[..., 0]), np.nan, np.inf)
         z2 = np.minimum((dmin / (sig0[None, None] * s[:, :, None])) ** 2, 25.0)
         with np.errstate(invalid="ignore"):
-            out = np.nanmean(_rho(z2).reshape(pred.shape[0], -1), axis=1)
+            out = nanmean(_rho(z2).reshape(pred.shape[0], -1), axis=1)
         return np.where(np.isnan(out), 10.0, out)
 
     def _extras_costs(self, sm, idx_l, trs, scale):
@@ -680,7 +680,7 @@ class _Matcher:
         sd = np.maximum(np.maximum(sm.place_std_mm[free], self.o.place_floor_mm), self.o.reach_spread * reach)
         z2 = ((local[:, None, :, :] - mu[None, :, None, :]) / sd[None, :, None, :]) ** 2
         with np.errstate(invalid="ignore"):
-            c = np.nanmean(_rho(z2).sum(-1), axis=0)
+            c = nanmean(_rho(z2).sum(-1), axis=0)
         if sm.reach_mean_mm is not None:
             # Distance from the context centre: fixed by bone lengths, nearly pose-free.
             rm = sm.reach_mean_mm[free]

@@ -247,7 +247,7 @@ class SubjectModel:
     @quiet_nan
     def fit(cls, points_mm: np.ndarray, *, n_partners: int = 5, max_frames: int = 400, min_frames: int = 5,
             n_candidates: int = 8, fallback=None, n_spares: int = 3, spare_weight: float = 0.05,
-            spare_spread_mm: float = 20.0) -> "SubjectModel":
+            spare_spread_mm: float = 20.0, _predict_all: bool = False) -> "SubjectModel":
         """Fit predictors from labeled trajectories.
 
         Parameters
@@ -341,11 +341,35 @@ class SubjectModel:
             weights.append(np.concatenate([np.ones(len(pk)), np.full(len(sp), spare_weight)]))
         model = cls(n_markers=n, partners=partners, local_mm=local, err_mm=np.full(n, np.nan),
                     weights=weights)
-        pred = model.predict(q)
+        # A frame's prediction depends on that frame alone: the fit frames' are rows of all.
+        pred_all = model.predict(p) if _predict_all else None
+        pred = pred_all[rows] if _predict_all else model.predict(q)
         err = np.linalg.norm(pred - q, axis=-1)
         with np.errstate(invalid="ignore"):
             model.err_mm = nanmedian(err, axis=0) if err.size else np.full(n, np.nan)
-        return model
+        return (model, pred_all) if _predict_all else model
+
+    @classmethod
+    def fit_predict(cls, points_mm: np.ndarray, **kwargs) -> tuple["SubjectModel", np.ndarray]:
+        """:meth:`fit`, and the fitted model's :meth:`predict` of *points_mm*.
+
+        Cheaper than the two one after the other: the fit's own error estimate is
+        taken from that prediction.
+
+        Parameters
+        ----------
+        points_mm : ndarray of shape (n_frames, n_markers, 3)
+            Labeled positions, NaN = missing.
+        **kwargs
+            As for :meth:`fit`.
+
+        Returns
+        -------
+        model : SubjectModel
+        prediction_mm : ndarray of shape (n_frames, n_markers, 3)
+            ``model.predict(points_mm)``.
+        """
+        return cls.fit(points_mm, _predict_all=True, **kwargs)
 
     def can_predict(self) -> np.ndarray:
         """(n_markers,) bool: markers with a predictor."""

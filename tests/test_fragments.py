@@ -402,3 +402,47 @@ def test_equal_distance_screen_keeps_what_every_frame_keeps(seed):
     assert [sorted(e.tolist()) for e, _ in got] == [sorted(e.tolist()) for e, _ in want]
     for (e1, d1), (e2, d2) in zip(got, want):
         np.testing.assert_array_equal(d1[:, np.argsort(e1)], d2[:, np.argsort(e2)])
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_batched_equal_distance_screen_rejects_only_what_the_test_rejects(seed):
+    """computed_tracks screens many common points at once before the axes test: a common
+    point it rejects has no group that the test over every frame keeps, and it does reject
+    those whose groups all fail (points at unequal distances from it)."""
+    from kdlabel.engine.fragments import _screen_equal_distances
+
+    rng = np.random.default_rng(seed)
+    f = 150
+    n_o = 5
+    centres = rng.normal(0.0, 300.0, (n_o, f, 3)) + np.cumsum(rng.normal(0.0, 3.0, (n_o, f, 3)), axis=1)
+    cols = [c for c in centres]
+    for i in range(n_o):
+        radius = 120.0 + 4.0 * np.sin(np.arange(f) / (7.0 + i))
+        # Common points 0 and 2: axis ends (equal distances, one off by a constant); the
+        # others: points at distances of their own.
+        offs = ([np.zeros(f), np.zeros(f), np.full(f, 0.05), np.full(f, 0.4)] if i % 2 == 0 else
+                [rng.normal(0.0, 1.0, f) + 3.0 * j for j in range(4)])
+        for off in offs:
+            d = rng.normal(size=(f, 3))
+            d /= np.linalg.norm(d, axis=-1, keepdims=True)
+            cols.append(centres[i] + (radius + off)[:, None] * d)
+    q = np.stack(cols, axis=1)                                                      # (f, n_o + 4 n_o, 3)
+    q[rng.random(q.shape[:2]) < 0.08] = NAN
+    seen = ~np.isnan(q[..., 0])
+    items = []
+    for i in range(n_o):
+        own = n_o + 4 * i + np.arange(4)
+        others = np.setdiff1d(np.arange(n_o, q.shape[1]), own)
+        groups = [own, own[:3], np.concatenate([own[:2], rng.choice(others, 2, replace=False)]),
+                  rng.choice(others, 4, replace=False)]
+        size = np.array([len(g) for g in groups])
+        members = np.zeros((len(groups), 12), dtype=int)
+        for r, g in enumerate(groups):
+            members[r, :len(g)] = g
+        items.append((i, members, size))
+    may = _screen_equal_distances(q, seen, items, 0.0125)
+    kept = [bool(_equal_distance_ends_plain(q, o, np.flatnonzero(seen[:, o]), m, s, 0.0125))
+            for o, m, s in items]
+    assert kept == [True, False, True, False, True]
+    assert all(may[i] for i in range(n_o) if kept[i])
+    assert not may[1] and not may[3]
