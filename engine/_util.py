@@ -66,16 +66,17 @@ def nan_mean_std(x, axis: int = 0):
     return mu, sd, cnt
 
 
-def nanmean(x, axis: int = 0):
-    """``np.nanmean(x, axis=axis)`` with the same sums (so the same values), without its
-    checks and warnings (a few times faster on the engine's small arrays); all-NaN slices
-    give NaN, silently."""
+def nanmean(x, axis: int = 0, *, keepdims: bool = False):
+    """``np.nanmean(x, axis=axis, keepdims=keepdims)`` with the same sums (so the same
+    values), without its checks and warnings (a few times faster on the engine's small
+    arrays); all-NaN slices give NaN, silently."""
     import numpy as np
 
     x = np.asarray(x, dtype=float)
     miss = np.isnan(x)
     with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(miss, 0.0, x).sum(axis=axis) / (~miss).sum(axis=axis)
+        return (np.where(miss, 0.0, x).sum(axis=axis, keepdims=keepdims)
+                / (~miss).sum(axis=axis, keepdims=keepdims))
 
 
 def nansum(x, axis: int = 0):

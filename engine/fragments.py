@@ -52,8 +52,12 @@ def remove_duplicates(points_mm: np.ndarray, *, tol_mm: float = 0.5, copy: bool 
     # Two points can only coincide in a frame where two of them share one key computed from
     # their rounded coordinates (equal points give equal keys; unequal ones rarely do): the full
     # comparison is made in those frames only (a sort of the keys per frame finds them).
-    g = np.round(p / tol_mm)
-    key = np.sort(g[..., 0] * 1e10 + g[..., 1] * 1e5 + g[..., 2], axis=1)      # NaN last
+    g = np.divide(p, tol_mm)
+    np.round(g, out=g)
+    key = g[..., 0] * 1e10
+    key += g[..., 1] * 1e5
+    key += g[..., 2]
+    key.sort(axis=1)                                                            # NaN last
     cand = np.flatnonzero((key[:, 1:] == key[:, :-1]).any(axis=1))
     if cand.size == 0:
         return p, 0
@@ -122,13 +126,16 @@ def find_fragments(points_mm: np.ndarray, *, max_jump_mm: float | None = None) -
         # Steps of the samples present in consecutive frames only (most columns of a
         # fragmented file are empty at any time).
         f, c = np.nonzero(present[1:] & present[:-1])
-        d = p[f + 1, c] - p[f, c]
+        flat = p.reshape(-1, 3)
+        lin = f * n_cols + c                  # np.take of flat indices: faster than p[f, c]
+        d = np.take(flat, lin + n_cols, axis=0) - np.take(flat, lin, axis=0)
         jump = np.sqrt((d * d).sum(-1)) > max_jump_mm
         begin[f[jump] + 1, c[jump]] = True
     # Column-major numbering: fragments of one column are consecutive.
     bt = begin.T
-    cum = np.cumsum(bt.ravel()).reshape(bt.shape) - 1
-    id_map = np.where(present.T, cum, -1).T.astype(np.int32)
+    cum = np.cumsum(bt.ravel(), dtype=np.int32).reshape(bt.shape)
+    cum -= 1
+    id_map = np.where(present.T, cum, np.int32(-1)).T
     fc, fs = np.nonzero(bt)
     # A fragment's last sample: present, and the next sample is missing or begins another.
     end = present.copy()

@@ -601,8 +601,10 @@ class _Samples:
         # Column-major order is fragment order, then frame order: fragments are numbered
         # column by column, in time order within a column (see find_fragments).
         c, f = np.nonzero(frags.id_map.T >= 0)
-        self.f, self.c, self.fid = f, c, frags.id_map[f, c].astype(np.int64)
-        self.x = points[self.f, self.c]
+        # (find_fragments' id_map is column-major: its transpose is contiguous.)
+        self.f, self.c = f, c
+        self.fid = np.take(frags.id_map.T, c * frags.id_map.shape[0] + f).astype(np.int64)
+        self.x = np.take(np.ascontiguousarray(points).reshape(-1, 3), f * points.shape[1] + c, axis=0)
         self.start = np.searchsorted(self.fid, np.arange(frags.n))
         self.count = np.diff(np.append(self.start, self.fid.size))
 
@@ -863,9 +865,13 @@ def _assignment(frags: Fragments, frag_label, frag_conf, n_frames, n_markers):
 
 
 def _gather(points, assign):
-    f, k = np.nonzero(assign >= 0)
+    """(n_frames, n_markers, 3) positions of the assigned columns, NaN where none (flat
+    indices and np.take: several times faster than fancy indexing on these shapes)."""
+    n_cols = points.shape[1]
+    lin = np.flatnonzero(assign >= 0)
+    src = lin // assign.shape[1] * n_cols + assign.ravel()[lin]
     out = np.full(assign.shape + (3,), np.nan)
-    out[f, k] = points[f, assign[f, k]]
+    out.reshape(-1, 3)[lin] = np.take(np.ascontiguousarray(points).reshape(-1, 3), src, axis=0)
     return out
 
 

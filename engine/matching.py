@@ -448,6 +448,11 @@ def _rho(z2):
     return np.log1p(z2)
 
 
+def _bits(mask) -> int:
+    """A boolean vector as a Python int bit set (bit i set where mask[i])."""
+    return int.from_bytes(np.packbits(np.asarray(mask, dtype=bool), bitorder="little").tobytes(), "little")
+
+
 class _Matcher:
     """Scoring machinery shared by every beam state."""
 
@@ -512,7 +517,7 @@ class _Matcher:
         if not (tr >= 0).any():
             return None
         with np.errstate(invalid="ignore"):
-            return np.nanmean(self.x[:, tr[tr >= 0]], axis=1)
+            return nanmean(self.x[:, tr[tr >= 0]], axis=1)
 
     # ---- batched scores -----------------------------------------------------
     def _fit_batch(self, shape, trs, weights):
@@ -579,7 +584,7 @@ class _Matcher:
         if not ref:
             return None
         with np.errstate(invalid="ignore"):
-            c_obs = np.nanmean(self.x[:, marker_track[ref]], axis=1)
+            c_obs = nanmean(self.x[:, marker_track[ref]], axis=1)
         return self.t.body_mean_mm[ref].mean(axis=0), c_obs
 
     def _order_costs(self, sm, idx, trs, scale, order_ref):
@@ -621,8 +626,9 @@ class _Matcher:
             xf = xf[~np.isnan(xf).any(axis=1)]
             q = pred[:, f]                                                   # (H, k, 3)
             if xf.shape[0]:
-                d2 = ((q * q).sum(-1)[..., None] + (xf * xf).sum(-1) - 2.0 * (q @ xf.T))
-                dmin[:, f] = np.sqrt(np.maximum(d2.min(axis=-1), 0.0))       # NaN stays NaN
+                # |q - x|^2 = |q|^2 + (|x|^2 - 2 q.x): the track term minimised first.
+                g = (xf * xf).sum(-1) - q @ (2.0 * xf).T
+                dmin[:, f] = np.sqrt(np.maximum(g.min(axis=-1) + (q * q).sum(-1), 0.0))   # NaN stays NaN
             else:
                 dmin[:, f] = np.where(np.isnan(q[..., 0]), np.nan, np.inf)
         z2 = np.minimum((dmin / (sig0[None, None] * s[:, :, None])) ** 2, 25.0)
@@ -772,10 +778,15 @@ class _Matcher:
         return out
 
     def _best_first(self, order, cands, anchors, allowed, allow_missing, missable, limit, costs, miss_cost):
-        """Uniform-cost enumeration, lazily: a node is a prefix plus a position in the
-        cost-sorted list of the options at the next level that are compatible with the
-        prefix (computed once per prefix); popping it pushes its next sibling and its first
-        child, so each output costs a few heap operations however many candidates there are."""
+        """Uniform-cost enumeration, lazily: a node is a prefix plus the options at the next
+        level that are compatible with the prefix and not yet taken (computed once per
+        prefix), in cost order; popping it pushes its next sibling and its first child, so
+        each output costs a few heap operations however many candidates there are.
+
+        Sets of options are Python ints used as bit sets (bit a: the level's a-th option by
+        cost): intersecting and taking the cheapest is then a couple of integer operations,
+        where numpy's per-call overhead on these few dozen options costs several times more.
+        """
         n_lv = len(order)
         base = tuple(anchors)
         if n_lv == 0:
@@ -792,9 +803,11 @@ class _Matcher:
             opts_c.append(cc[srt])
         step_min = [float(cc[0]) if cc.size else np.inf for cc in opts_c]
         rest = np.concatenate([np.cumsum(step_min[::-1])[::-1], [0.0]])
-        rest = np.where(np.isfinite(rest), rest, 0.0)
-
-        reals = [t >= 0 for t in opts_t]
+        rest = np.where(np.isfinite(rest), rest, 0.0).tolist()
+        tracks_l = [t.tolist() for t in opts_t]
+        costs_l = [c.tolist() for c in opts_c]
+        reals = [_bits(t >= 0) for t in opts_t]
+        every = [(1 << t.size) - 1 for t in opts_t]
         pair_ok: dict = {}          # (level, marker, track) -> options of the level compatible with it
 
         def compatible(k, i2, j2):
@@ -802,45 +815,46 @@ class _Matcher:
             v = pair_ok.get(key)
             if v is None:
                 t = opts_t[k]
-                v = ~reals[k] | (allowed[(order[k], i2)][np.maximum(t, 0), j2] & (t != j2))
+                v = _bits((t < 0) | (allowed[(order[k], i2)][np.maximum(t, 0), j2] & (t != j2)))
                 pair_ok[key] = v
             return v
 
         def valid(k, prefix, n_missing):
-            """Option indices at level k compatible with the prefix, in cost order."""
-            ok = reals[k].copy() if n_missing >= allow_missing else np.ones(opts_t[k].size, dtype=bool)
+            """Options at level k compatible with the prefix (a bit set)."""
+            ok = reals[k] if n_missing >= allow_missing else every[k]
             for i2, j2 in base + prefix:
                 if j2 >= 0:
                     ok &= compatible(k, i2, j2)
-            return np.flatnonzero(ok)
+            return ok
 
         out = []
-        heap = []
+        heap = []                    # (bound, tie, cost of the prefix, level, prefix, n_missing, options left)
         tie = 0
-
-        def push(g_prefix, prefix, n_missing, vl, pos):
-            nonlocal tie
-            if pos >= vl.size:
-                return
-            k = len(prefix)
-            a = int(vl[pos])
-            g = g_prefix + float(opts_c[k][a])
-            tie += 1
-            heapq.heappush(heap, (g + float(rest[k + 1]), tie, g_prefix, prefix, n_missing, vl, pos))
-
-        push(0.0, (), 0, valid(0, (), 0), 0)
+        left = valid(0, (), 0)
+        if left:
+            a = (left & -left).bit_length() - 1                       # the cheapest left
+            heap.append((costs_l[0][a] + rest[1], 0, 0.0, 0, (), 0, left))
+        push, pop = heapq.heappush, heapq.heappop
         while heap and len(out) < limit:
-            _, _, g_prefix, prefix, n_missing, vl, pos = heapq.heappop(heap)
-            push(g_prefix, prefix, n_missing, vl, pos + 1)             # next sibling
-            k = len(prefix)
-            a = int(vl[pos])
-            tk = int(opts_t[k][a])
+            _, _, g_prefix, k, prefix, n_missing, left = pop(heap)
+            a = (left & -left).bit_length() - 1
+            sib = left & (left - 1)                                     # next sibling
+            if sib:
+                tie += 1
+                push(heap, (g_prefix + costs_l[k][(sib & -sib).bit_length() - 1] + rest[k + 1], tie, g_prefix,
+                            k, prefix, n_missing, sib))
+            tk = tracks_l[k][a]
             assigned = prefix + ((order[k], tk),)
-            n_m = n_missing + int(tk < 0)
             if k + 1 == n_lv:
                 out.append(dict(base + assigned))
                 continue
-            push(g_prefix + float(opts_c[k][a]), assigned, n_m, valid(k + 1, assigned, n_m), 0)   # first child
+            n_m = n_missing + (tk < 0)
+            child = valid(k + 1, assigned, n_m)                           # first child
+            if child:
+                g = g_prefix + costs_l[k][a]
+                tie += 1
+                push(heap, (g + costs_l[k + 1][(child & -child).bit_length() - 1] + rest[k + 2], tie, g, k + 1,
+                            assigned, n_m, child))
         return out
 
     def _root_search(self, sm, var, tol, free, allow_missing, missable):
@@ -877,11 +891,23 @@ class _Matcher:
         rest.sort(key=lambda i: (var[i], -dt[i, a0] - dt[i, b0]))
         out = []
         limit = o.max_hypotheses_root
+        rigid = self.s <= tol
+
+        def pair_ok(i, i2, j2, scale):
+            """Tracks that may be marker i, given marker i2 on track j2, at this scale."""
+            d = self.m[:, j2]
+            e = scale * dt[i, i2]
+            t = o.ratio_tol if (var[i] or var[i2]) else rt
+            return rigid[:, j2] & (d >= e / t) & (d <= e * t)
+
         for j, k in cand_pairs:
             if len(out) >= limit:
                 break
             scale = r[j, k]
             chosen = {**fixed, a0: int(j), b0: int(k)}
+            # What the markers fixed for this pair allow at every level, made once per level.
+            first = [(i2, j2) for i2, j2 in chosen.items() if j2 >= 0]
+            base: dict[int, np.ndarray] = {}
 
             def rec(q, chosen, n_missing):
                 if len(out) >= limit:
@@ -890,14 +916,16 @@ class _Matcher:
                     out.append(dict(chosen))
                     return
                 i = rest[q]
-                ok = np.ones(self.n_tracks, dtype=bool)
-                for i2, j2 in chosen.items():
-                    if j2 < 0:
-                        continue
-                    d = self.m[:, j2]
-                    e = scale * dt[i, i2]
-                    t = o.ratio_tol if (var[i] or var[i2]) else rt
-                    ok &= (self.s[:, j2] <= tol) & (d >= e / t) & (d <= e * t)
+                if q not in base:
+                    ok = np.ones(self.n_tracks, dtype=bool)
+                    for i2, j2 in first:
+                        ok &= pair_ok(i, i2, j2, scale)
+                    base[q] = ok
+                ok = base[q].copy()
+                for i2 in rest[:q]:
+                    j2 = chosen[i2]
+                    if j2 >= 0:
+                        ok &= pair_ok(i, i2, j2, scale)
                 for j2 in chosen.values():
                     if j2 >= 0:
                         ok[j2] = False
@@ -1070,7 +1098,7 @@ class _Matcher:
                 n_assigned = (_hyp_array(hyps)[1] >= 0).sum(axis=1)
                 hyps = [hyps[r] for r in np.flatnonzero(n_assigned >= n_required)]
             if root:
-                hyps = [h for h in hyps if self._root_ratio_ok(sm, var, h)]
+                hyps = [h for h, ok in zip(hyps, self._root_ratios_ok(sm, var, hyps)) if ok]
             if hyps:
                 break
         if not hyps:
@@ -1129,15 +1157,33 @@ class _Matcher:
             r.margin = (min(others) - r.score) if others else np.inf
         return results
 
-    def _root_ratio_ok(self, sm, var, h):
-        idx = [i for i in h if h[i] >= 0 and not var[i]]
-        ratios = []
-        for a in range(len(idx)):
-            for b in range(a + 1, len(idx)):
-                d = np.linalg.norm(sm.shape_mm[idx[a]] - sm.shape_mm[idx[b]])
+    def _root_ratios_ok(self, sm, var, hyps) -> np.ndarray:
+        """(H,) bool: every hypothesis whose bony distances (template distance short_mm or
+        more) agree on one scale: largest / smallest ratio of observed to template distance
+        within ratio_tol_bony squared (true with fewer than one such distance)."""
+        if not hyps:
+            return np.zeros(0, dtype=bool)
+        keys, a_all = _hyp_array(hyps)
+        pairs, dts = [], []
+        for ia in range(len(keys)):
+            for ib in range(ia + 1, len(keys)):
+                ka, kb = keys[ia], keys[ib]
+                if var[ka] or var[kb]:
+                    continue
+                d = np.linalg.norm(sm.shape_mm[ka] - sm.shape_mm[kb])
                 if d >= self.o.short_mm:
-                    ratios.append(self.m[h[idx[a]], h[idx[b]]] / d)
-        return not ratios or max(ratios) / min(ratios) <= self.o.ratio_tol_bony ** 2
+                    pairs.append((ia, ib))
+                    dts.append(d)
+        if not pairs:
+            return np.ones(len(hyps), dtype=bool)
+        pa, pb = np.array(pairs).T
+        ta, tb = a_all[:, pa], a_all[:, pb]
+        both = (ta >= 0) & (tb >= 0)
+        ratio = self.m[np.maximum(ta, 0), np.maximum(tb, 0)] / np.array(dts)
+        hi = np.where(both, ratio, -np.inf).max(axis=1)
+        lo = np.where(both, ratio, np.inf).min(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return ~both.any(axis=1) | (hi / lo <= self.o.ratio_tol_bony ** 2)
 
     def _mirror_costs(self, idx_l, trs, ref, var):
         """Disagreement of a hypothesis' distances with the mirror-image segment's (same subject)."""

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._util import nanmedian, quiet_nan
+from ._util import nanmean, nanmedian, quiet_nan
 
 from .rigid import apply_transform, fit_transform
 from .stats import DistanceStats
@@ -147,8 +147,8 @@ def _spare_positions(q, items, *, min_frames, max_spread_mm):
         r, t, _, _ = fit_transform(np.broadcast_to(shapes, x.shape), x, compute_rms=False)
         loc = np.einsum("fgji,fgkj->fgki", r, q[:, sps] - t[:, :, None, :])    # (f, G, n_s, 3)
         seen = ~np.isnan(loc[..., 0])
-        mean = np.nanmean(loc, axis=0)                                         # (G, n_s, 3)
-        spread = np.sqrt(np.nanmean(((loc - mean) ** 2).sum(-1), axis=0))     # (G, n_s)
+        mean = nanmean(loc, axis=0)                                         # (G, n_s, 3)
+        spread = np.sqrt(nanmean(((loc - mean) ** 2).sum(-1), axis=0))     # (G, n_s)
         ok = (seen.sum(0) >= min_frames) & (spread <= max_spread_mm)
         for g, i in enumerate(members):
             out[i] = (sps[g][ok[g]], mean[g][ok[g]])
@@ -179,13 +179,13 @@ def _procrustes_means(q, sets, *, n_iter: int = 2):
     usable = nvis >= 3
     ref = pts[np.arange(len(sets)), np.argmax(nvis, axis=1)]        # (B, size, 3)
     for _ in range(n_iter):
-        ref_c = ref - np.nanmean(ref, axis=1, keepdims=True)
+        ref_c = ref - nanmean(ref, axis=1, keepdims=True)
         r, t, s, _ = fit_transform(pts, ref_c[:, None], min_points=3, compute_rms=False)
         good = ~np.isnan(s) & usable
         aligned = apply_transform(np.where(good[..., None, None], r, np.nan), t, 1.0, pts)
-        new = np.nanmean(aligned, axis=1)
+        new = nanmean(aligned, axis=1)
         ref = np.where(np.isnan(new), ref_c, new)
-    ref = ref - np.nanmean(ref, axis=1, keepdims=True)
+    ref = ref - nanmean(ref, axis=1, keepdims=True)
     return [ref[b, :len(st)] for b, st in enumerate(sets)]
 
 

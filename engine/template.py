@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._util import nanmedian, quiet_nan
+from ._util import nanmean, nanmedian, quiet_nan
 
 from .markersets import MarkerSet, marker_set_from_dict, mirror_name
 from .rigid import apply_transform, fit_transform, procrustes_mean
@@ -353,8 +353,7 @@ def side_coordinates(r, t, parent_centre_mm, axis, points_mm) -> np.ndarray:
         NaN where undefined.
     """
     x = np.asarray(points_mm, dtype=float)
-    with np.errstate(invalid="ignore"):
-        c = np.nanmean(x, axis=1)                                   # (n, 3)
+    c = nanmean(x, axis=1)                                          # (n, 3)
     d0 = np.where(np.isnan(x), 0.0, x - c[:, None, :])
     cov = np.einsum("nki,nkj->nij", d0, d0)
     _, vecs = np.linalg.eigh(cov)
