@@ -340,14 +340,15 @@ def labeled_output(
     assign = np.asarray(assignment)
     n_frames, n_cols = raw.shape[:2]
     n_markers = assign.shape[1]
-    f, k = np.nonzero(assign >= 0)
-    c = assign[f, k]
+    # Flat indices and np.take: several times faster than fancy indexing on these shapes.
+    lin = np.flatnonzero(assign >= 0)
+    src = lin // max(n_markers, 1) * n_cols + assign.ravel()[lin]             # input sample
     marker_pts = np.full((n_frames, n_markers, 3), np.nan)
     marker_res = np.full((n_frames, n_markers), -1.0)
-    marker_pts[f, k] = raw[f, c]
-    marker_res[f, k] = res[f, c]
+    marker_pts.reshape(-1, 3)[lin] = np.take(np.ascontiguousarray(raw).reshape(-1, 3), src, axis=0)
+    marker_res.reshape(-1)[lin] = np.take(res, src)
     used = np.zeros((n_frames, n_cols), dtype=bool)
-    used[f, c] = True
+    used.reshape(-1)[src] = True
     present = ~missing_points(raw)
     unused = present & ~used
     if usable is not None:

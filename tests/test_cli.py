@@ -507,3 +507,42 @@ def test_run_demo_scores_with_the_truth():
     assert trial.fps > 0
     with pytest.raises(offline.OfflineError, match="method"):
         offline.run_demo(motions=("rom",), method="nearest")
+
+
+def test_labeled_output_takes_every_assigned_sample_and_keeps_the_rest_unidentified():
+    """labeled_output against a plain per-sample loop: marker points and residuals from
+    their assigned input samples, every input column with a sample no marker took as one
+    unidentified point (only those samples), declared model outputs never."""
+    from kdlabel.replay.offline import labeled_output
+
+    rng = np.random.default_rng(3)
+    n_frames, n_cols, n_markers = 40, 9, 4
+    raw = rng.normal(0.0, 500.0, (n_frames, n_cols, 3))
+    raw[rng.random((n_frames, n_cols)) < 0.2] = np.nan
+    res = rng.random((n_frames, n_cols))
+    usable = np.ones(n_cols, dtype=bool)
+    usable[8] = False
+    assign = np.full((n_frames, n_markers), -1)
+    for f in range(n_frames):
+        cols = rng.permutation(np.flatnonzero(~np.isnan(raw[f, :8, 0])))[:n_markers]
+        take = rng.random(cols.size) < 0.8
+        assign[f, :cols.size] = np.where(take, cols, -1)
+    pts, r, extra = labeled_output(raw, res, assign, usable=usable)
+    want_extra = [c for c in range(n_cols) if usable[c] and any(
+        not np.isnan(raw[f, c, 0]) and c not in assign[f] for f in range(n_frames))]
+    assert extra.tolist() == want_extra and 8 not in want_extra
+    assert pts.shape == (n_frames, n_markers + len(want_extra), 3)
+    for f in range(n_frames):
+        for k in range(n_markers):
+            c = assign[f, k]
+            if c >= 0:
+                np.testing.assert_array_equal(pts[f, k], raw[f, c])
+                assert r[f, k] == res[f, c]
+            else:
+                assert np.isnan(pts[f, k]).all() and r[f, k] == -1.0
+        for i, c in enumerate(want_extra):
+            if not np.isnan(raw[f, c, 0]) and c not in assign[f]:
+                np.testing.assert_array_equal(pts[f, n_markers + i], raw[f, c])
+                assert r[f, n_markers + i] == res[f, c]
+            else:
+                assert np.isnan(pts[f, n_markers + i]).all() and r[f, n_markers + i] == -1.0
