@@ -169,9 +169,9 @@ def _minors(a):
 def _adjugate_sym(a):
     """The 10 distinct entries of the adjugate of symmetric 4x4 matrices given as nested
     lists of arrays, by Laplace's expansion in 2x2 minors: rows 00 01 02 03 11 12 13 22 23 33,
-    shape (10, ...)."""
+    a list of 10 arrays (not stacked: _fit_soa reads four of them, then one row per fit)."""
     (s0, s1, s2, s3, s4, s5), (c0, c1, c2, c3, c4, c5) = _minors(a)
-    return np.stack([
+    return [
         a[1][1] * c5 - a[1][2] * c4 + a[1][3] * c3,
         -a[0][1] * c5 + a[0][2] * c4 - a[0][3] * c3,
         a[3][1] * s5 - a[3][2] * s4 + a[3][3] * s3,
@@ -181,7 +181,7 @@ def _adjugate_sym(a):
         a[2][0] * s5 - a[2][2] * s2 + a[2][3] * s1,
         a[3][0] * s4 - a[3][1] * s2 + a[3][3] * s0,
         -a[2][0] * s4 + a[2][1] * s2 - a[2][3] * s0,
-        a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0])
+        a[2][0] * s3 - a[2][1] * s1 + a[2][2] * s0]
 
 
 # Row i of a symmetric 4x4 matrix as indices into _adjugate_sym's 10 entries; its diagonal.
@@ -202,22 +202,36 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
     Where that row vanishes (a repeated eigenvalue: collinear points) LAPACK's eigh decides.
     """
     n_b = dst.shape[0]
-    a_in = np.ascontiguousarray(np.transpose(src, (2, 1, 0)))             # (3, m, B)
-    b_in = np.ascontiguousarray(np.transpose(dst, (2, 1, 0)))
-    valid = ~np.isnan(a_in[0] + a_in[1] + a_in[2] + b_in[0] + b_in[1] + b_in[2])     # (m, B)
+    a = np.transpose(src, (2, 1, 0)).copy()                                # (3, m, B), our own
+    b = np.transpose(dst, (2, 1, 0)).copy()
+    miss = a[0] + a[1]
+    miss += a[2]
+    miss += b[0]
+    miss += b[1]
+    miss += b[2]
+    miss = np.isnan(miss)
+    valid = ~miss                                                           # (m, B)
     w = valid.astype(float)
     if weights is not None:
         w *= weights.T
     wsum = w.sum(0)
     ok = ((w > 0).sum(0) >= min_points) & (wsum > 0)
     inv = 1.0 / np.where(wsum > 0, wsum, 1.0)
-    a = np.where(valid, a_in, 0.0)
-    b = np.where(valid, b_in, 0.0)
+    miss_any = bool(miss.any())
+    if miss_any:
+        a[:, miss] = 0.0
+        b[:, miss] = 0.0
     ca = np.einsum("pb,ipb->ib", w, a) * inv                                 # (3, B)
     cb = np.einsum("pb,ipb->ib", w, b) * inv
-    a0 = a - ca[:, None]
-    b0 = b - cb[:, None]
-    wa = w * a0
+    if compute_rms:
+        a0 = a - ca[:, None]
+        b0 = b - cb[:, None]
+    else:                                           # a and b are not needed uncentred
+        a0, b0 = a, b
+        a0 -= ca[:, None]
+        b0 -= cb[:, None]
+    # Unit weights (no point missing, none given): w * a0 is a0 itself.
+    wa = a0 if weights is None and not miss_any else w * a0
     sm = np.einsum("ipb,jpb->ijb", wa, b0) * inv                             # (3, 3, B): S_ij
     sm = np.where(np.isfinite(sm), sm, 0.0)
     ga = np.einsum("ipb,ipb->b", wa, a0) * inv
@@ -231,7 +245,10 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
                  + sm[0, 2] * (sm[1, 0] * sm[2, 1] - sm[1, 1] * sm[2, 0]))     # -tr(N^3)/3
     s_, c_ = _minors(nn)
     c0 = s_[0] * c_[5] - s_[1] * c_[4] + s_[2] * c_[3] + s_[3] * c_[2] - s_[4] * c_[1] + s_[5] * c_[0]
-    scale_n = np.maximum(np.abs(np.stack(diag + off)).max(0), 1e-300)
+    scale_n = np.abs(diag[0])
+    for e in diag[1:] + off:
+        np.maximum(scale_n, np.abs(e), out=scale_n)
+    np.maximum(scale_n, 1e-300, out=scale_n)
     gg = ga * gb
     lam = np.sqrt(np.where(np.isfinite(gg) & (gg > 0), gg, 0.0)) * (1.0 + 1e-9) + 1e-12 * scale_n
     # Newton's steps, on the fits still moving only once they are a minority (idx: which).
@@ -257,8 +274,8 @@ def _fit_soa(src, dst, weights, scale, min_points, compute_rms):
     # q q^T times a constant: row i's size goes with |q_i|, as its diagonal entry (q_i^2) does,
     # so the row of the largest diagonal entry is the best conditioned.
     adj = _adjugate_sym([[nn[i][j] - lam if i == j else nn[i][j] for j in range(4)] for i in range(4)])
-    best = np.argmax(np.abs(adj[_SYM_DIAG]), axis=0)
-    q = adj[_SYM_ROWS[best].T, np.arange(n_b)]                               # (4, B)
+    best = np.argmax(np.abs(np.stack([adj[d] for d in _SYM_DIAG])), axis=0)
+    q = np.stack([np.choose(best, [adj[_SYM_ROWS[r, i]] for r in range(4)]) for i in range(4)])   # (4, B)
     top = np.sqrt((q * q).sum(0))
     q /= np.maximum(top, 1e-300)
     # Rayleigh quotient: the eigenvalue to (nearly) machine precision even where Newton
