@@ -349,8 +349,7 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
         # Where the partners at the end of each candidate are now (a partner that ended since
         # is followed along its track): fitted before the loop when every partner seen now
         # is still its own fragment; otherwise here, the candidates of this frame at once.
-        src = np.full((len(cands), n_partners, 3), np.nan)
-        dst = np.full((len(cands), n_partners, 3), np.nan)
+        src = dst = None
         fit_rows = []
         for i, tr in enumerate(cands):
             k = dormant[tr]
@@ -360,6 +359,9 @@ def stitch_fragments(points_mm: np.ndarray, frags: Fragments, *, rate_hz: float,
                     pred[i] = fits.pred[row]
                     tol[i] = gate_mm + 2.0 * fits.rms[row] + partners[k][2]
                 continue
+            if src is None:
+                src = np.full((len(cands), n_partners, 3), np.nan)
+                dst = np.full((len(cands), n_partners, 3), np.nan)
             t0 = frags.stop[k] - 1
             n_ok = 0
             for q in partners[k][0]:

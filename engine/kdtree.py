@@ -67,7 +67,8 @@ def rotation_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     if na == 0 or nb == 0:
         return np.eye(3)
     a, b = a / na, b / nb
-    v = np.cross(a, b)
+    (a0, a1, a2), (b0, b1, b2) = a.tolist(), b.tolist()
+    v = np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])   # np.cross(a, b), cheaper
     c = float(np.dot(a, b))
     s = np.linalg.norm(v)
     if s < 1e-12:
@@ -125,6 +126,19 @@ def _replay(node: _Node, points: np.ndarray, idx: np.ndarray, out: list):
     order = idx[np.argsort(points[idx, node.axis], kind="stable")]
     _replay(node.left, points, order[:node.n_left], out)
     _replay(node.right, points, order[node.n_left:], out)
+
+
+def _replay_batch(node: _Node, points: np.ndarray, idx: np.ndarray, out: list):
+    """:func:`_replay` of R point sets at once: points (R, m, 3), idx (R, s); appends, leaf
+    by leaf, the (R,) point of every set (a node's subsets have one size in every set, so
+    each split is one stable argsort of all of them)."""
+    if node.axis < 0:
+        out.append(idx[:, 0])
+        return
+    vals = np.take_along_axis(points[:, :, node.axis], idx, axis=1)
+    order = np.take_along_axis(idx, np.argsort(vals, axis=1, kind="stable"), axis=1)
+    _replay_batch(node.left, points, order[:, :node.n_left], out)
+    _replay_batch(node.right, points, order[:, node.n_left:], out)
 
 
 class LocalKDTree:
@@ -218,19 +232,22 @@ class LocalKDTree:
         twists = cache[key]
         c, co = orientation_vector(a)
         centred = a - c
-        seen, out = set(), []
+        aligned = []
         for flip in ((False, True) if flips else (False,)):
             base = centred @ rotation_onto(co, -self.orientation_ if flip else self.orientation_).T
-            for rot in twists:
-                aligned = base @ rot.T
-                leaves: list[int] = []
-                _replay(self._root, aligned, np.arange(self.m), leaves)
-                perm = np.empty(self.m, dtype=int)
-                perm[self.leaf_order_] = leaves
-                key2 = perm.tobytes()
-                if key2 not in seen:
-                    seen.add(key2)
-                    out.append(perm)
+            aligned += [base @ rot.T for rot in twists]
+        # Every twist and flip replayed at once (the same leaves as one by one).
+        al = np.stack(aligned)                                                 # (R, m, 3)
+        leaves: list = []
+        _replay_batch(self._root, al, np.broadcast_to(np.arange(self.m), (al.shape[0], self.m)), leaves)
+        perms = np.empty((al.shape[0], self.m), dtype=int)
+        perms[:, self.leaf_order_] = np.stack(leaves, axis=1)
+        seen, out = set(), []
+        for perm in perms:
+            key2 = perm.tobytes()
+            if key2 not in seen:
+                seen.add(key2)
+                out.append(perm.copy())
         return out
 
 

@@ -1299,7 +1299,9 @@ class _Matcher:
         # Hypotheses grouped by the template markers they assign, groups in order of appearance.
         code = assigned @ (1 << np.arange(len(keys), dtype=np.int64))
         _, first, inv = np.unique(code, return_index=True, return_inverse=True)
-        pre = []
+        # The prefilter's totals of all groups, in order of appearance; the kept ones in
+        # (stable) order of total, as items (total, base, idx, row in group, hypothesis).
+        tots, bases, rows_g, idxs = [], [], [], []
         for g in np.argsort(first, kind="stable"):
             rows = np.flatnonzero(inv.ravel() == g)
             pattern = assigned[rows[0]]
@@ -1308,23 +1310,38 @@ class _Matcher:
             trs = a_all[np.ix_(rows, np.flatnonzero(pattern))]
             base, proxy = self._cheap_costs(sm, var, idx_l, trs, place, anchor_tracks, scale, missing_all[rows],
                                             free_scale=root)
-            for a, row in enumerate(rows):
-                pre.append((float(base[a] + proxy[a]), float(base[a]), idx, a, hyps[row]))
-        pre.sort(key=lambda z: z[0])
-        keep = pre[:o.full_score_root if root else o.full_score]
+            tots.append(base + proxy)
+            bases.append(base)
+            rows_g.append(rows)
+            idxs.append(idx)
+        tot = np.concatenate(tots)
+        base_all = np.concatenate(bases)
+        row_all = np.concatenate(rows_g)
+        grp = np.repeat(np.arange(len(idxs)), [r.size for r in rows_g])
+        pos = np.concatenate([np.arange(r.size) for r in rows_g])
+        if np.isnan(tot).any():          # as Python's sort of the floats would order them
+            order = sorted(range(tot.size), key=lambda i: float(tot[i]))
+        else:
+            order = np.argsort(tot, kind="stable").tolist()
+
+        def item(i):
+            return (float(tot[i]), float(base_all[i]), idxs[grp[i]], int(pos[i]), hyps[row_all[i]])
+
+        n_keep = o.full_score_root if root else o.full_score
+        keep = [item(i) for i in order[:n_keep]]
         if root and self.absent_pass:
             # The prefilter cannot see the whole-body fit, which is what tells a pelvis without
             # one of its markers from four points of a forearm: every pattern of absent markers
             # gets some full scorings of its own.
-            seen = {id(it) for it in keep}
-            per = {}
-            for it in pre:
-                lst = per.setdefault(it[2], [])
-                if len(lst) < o.full_score_root_pattern:
-                    lst.append(it)
-                    if id(it) not in seen:
-                        keep.append(it)
-                        seen.add(id(it))
+            seen = set(order[:n_keep])
+            per: dict = {}
+            for i in order:
+                n_per = per.get(grp[i], 0)
+                if n_per < o.full_score_root_pattern:
+                    per[grp[i]] = n_per + 1
+                    if i not in seen:
+                        keep.append(item(i))
+                        seen.add(i)
         groups2 = {}
         for item in keep:
             groups2.setdefault(item[2], []).append(item)

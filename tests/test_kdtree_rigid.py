@@ -194,6 +194,36 @@ def test_candidates_contain_truth_for_random_similarities():
     assert misses == []
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_candidates_are_the_twisted_and_flipped_correspondences(seed):
+    """candidates replays every twist and flip at once: the same correspondences, in the same
+    order, as ``correspond`` one twist and flip at a time (duplicates dropped), also with
+    tied coordinates and planar or coincident template points."""
+    rng = np.random.default_rng(seed)
+    for m in range(1, 9):
+        t = rng.normal(0.0, 100.0, (m, 3))
+        if seed % 2:
+            t[:, 2] = 0.0
+        if m > 2 and seed == 4:
+            t[1] = t[0]
+        a = t @ np.linalg.qr(rng.normal(size=(3, 3)))[0].T + rng.normal(0.0, 8.0, (m, 3))
+        if seed == 3:
+            a = np.round(a, -1)
+        tree = LocalKDTree(t)
+        for n_twists, flips in ((12, True), (5, False), (1, True)):
+            want, seen = [], set()
+            for flip in ((False, True) if flips else (False,)):
+                for k in range(n_twists):
+                    p = tree.correspond(a, twist_rad=2 * np.pi * k / n_twists, flip=flip)
+                    if p.tobytes() not in seen:
+                        seen.add(p.tobytes())
+                        want.append(p)
+            got = tree.candidates(a, n_twists=n_twists, flips=flips)
+            assert len(got) == len(want)
+            for g, w in zip(got, want):
+                np.testing.assert_array_equal(g, w)
+
+
 def test_candidates_twist_needed():
     # A twist about the orientation vector defeats the paper's single
     # correspondence for this shape, but one of the twisted candidates is right.
