@@ -418,7 +418,9 @@ def tracks_points(points_mm: np.ndarray, frags: Fragments, track: np.ndarray) ->
     tmap = np.where(frags.id_map >= 0, track[np.maximum(frags.id_map, 0)], -1)
     out = np.full((p.shape[0], n_tracks, 3), np.nan)
     f, c = np.nonzero(tmap >= 0)
-    out[f, tmap[f, c]] = p[f, c]
+    # Flat indices and np.take: several times faster than out[f, tmap[f, c]] = p[f, c].
+    out.reshape(-1, 3)[f * n_tracks + tmap[f, c]] = np.take(np.ascontiguousarray(p).reshape(-1, 3),
+                                                            f * p.shape[1] + c, axis=0)
     return out, tmap
 
 

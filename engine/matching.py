@@ -1629,6 +1629,11 @@ def _commit(mt, template, seg, res, state, root, scale_to=None):
     return tm, tc, mk, scale
 
 
+#: Relative margin by which a labeling's total must beat another's in _solve (rounding: the
+#: same total computed along two paths differs in its last digits).
+_TIE = 1e-9
+
+
 def _solve(mt, template, seg_name, state, depth, budget=np.inf):
     """Best labeling of the subtree rooted at seg_name (its own hypotheses, then its children's).
 
@@ -1703,10 +1708,13 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
     best = None
 
     def beats(total):
-        # Without a bound yet (first hypothesis at the top), anything is a labeling.
+        # Without a bound yet (first hypothesis at the top), anything is a labeling. A total
+        # must be lower by more than rounding: two branches often reach labelings of the
+        # same total (the same subtree labeling through another hypothesis above it), and a
+        # last-digit difference must not decide between them (the first found is kept).
         if best is not None:
-            return total < best[0]
-        return budget == np.inf or total < budget
+            return total < best[0] - _TIE * max(1.0, abs(best[0]))
+        return budget == np.inf or total < budget - _TIE * max(1.0, abs(budget))
 
     def run(candidates, scales_to=(None,)):
         nonlocal best
