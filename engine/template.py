@@ -327,6 +327,45 @@ def parent_centre(parent_shape_mm: np.ndarray, parent_points_mm: np.ndarray) -> 
         return np.nanmean(parent_points_mm, axis=1)
 
 
+def _principal_directions(cov):
+    """Unit eigenvector of the largest eigenvalue of symmetric positive semi-definite 3x3
+    matrices, shape (n, 3, 3) -> (n, 3); up to sign, as ``np.linalg.eigh(cov)[1][..., 2]``
+    (to 1e-15 where that eigenvalue is distinct).
+
+    In closed form (the largest root of the characteristic cubic by the trigonometric
+    method, then the longest cross product of two rows of ``cov - lambda I``): LAPACK's
+    solver costs about four times more on these small matrices. Where that cross product
+    is too short to trust (the largest eigenvalue repeated, a zero matrix) LAPACK decides.
+    """
+    a00, a01, a02 = cov[:, 0, 0], cov[:, 0, 1], cov[:, 0, 2]
+    a11, a12, a22 = cov[:, 1, 1], cov[:, 1, 2], cov[:, 2, 2]
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1) / 6.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02)
+               + a02 * (a01 * a12 - b11 * a02))
+        r = np.clip(det / (2.0 * p ** 3), -1.0, 1.0)
+    lam = q + 2.0 * p * np.cos(np.arccos(np.where(np.isfinite(r), r, 1.0)) / 3.0)
+    m00, m11, m22 = a00 - lam, a11 - lam, a22 - lam
+    # Rows (m00, a01, a02), (a01, m11, a12), (a02, a12, m22): their three cross products.
+    c = np.stack([
+        np.stack([a01 * a12 - a02 * m11, a02 * a01 - m00 * a12, m00 * m11 - a01 * a01], -1),
+        np.stack([a01 * m22 - a02 * a12, a02 * a02 - m00 * m22, m00 * a12 - a01 * a02], -1),
+        np.stack([m11 * m22 - a12 * a12, a12 * a02 - a01 * m22, a01 * a12 - m11 * a02], -1)], 1)  # (n, 3, 3)
+    n2 = (c * c).sum(-1)                                            # (n, 3)
+    best = np.argmax(n2, axis=1)
+    rows = np.arange(cov.shape[0])
+    v = c[rows, best]
+    top = n2[rows, best]
+    f = v / np.sqrt(np.where(top > 0, top, 1.0))[:, None]
+    weak = ~(top > 1e-12 * np.maximum(lam, 0.0) ** 4) | ~np.isfinite(top)
+    if weak.any():
+        f[weak] = np.linalg.eigh(cov[weak])[1][..., :, 2]
+    return f
+
+
 def side_coordinates(r, t, parent_centre_mm, axis, points_mm) -> np.ndarray:
     """Coordinates of a segment's points along its parent-facing direction.
 
@@ -356,8 +395,7 @@ def side_coordinates(r, t, parent_centre_mm, axis, points_mm) -> np.ndarray:
     c = nanmean(x, axis=1)                                          # (n, 3)
     d0 = np.where(np.isnan(x), 0.0, x - c[:, None, :])
     cov = np.einsum("nki,nkj->nij", d0, d0)
-    _, vecs = np.linalg.eigh(cov)
-    f = vecs[..., :, 2]                                             # principal direction
+    f = _principal_directions(cov)                                  # principal direction
     ref = np.einsum("nij,j->ni", r, axis)
     f = f * np.where((f * ref).sum(-1, keepdims=True) < 0, -1.0, 1.0)
     d = parent_centre_mm - c

@@ -406,9 +406,16 @@ def test_custom_marker_set_plb4_walk():
     assert on_other_marker.sum() <= FALSE_MAX * lab.sum(), msg
 
 
-def test_custom_marker_set_aml62_self():
+def test_custom_marker_set_aml62_self(monkeypatch):
     """62-marker AML set: template from aml_kneeltoprone_labelled, labeling that trial with its
-    labels hidden (fragmented, shuffled)."""
+    labels hidden (fragmented, shuffled).
+
+    Its search meets two branches whose labelings total the same to the last digits: the
+    labels must not depend on those digits (here: the side cue's principal directions from
+    the closed form or from LAPACK, equal to 1e-15, which once made the later branch win and
+    left RAC, LAC, RHAND and LHAND out: 94.0 % correct)."""
+    import kdlabel.engine.template as template_mod
+
     tmpl = _custom_model("aml62.toml", "aml_kneeltoprone_labelled.c3d")
     ms = tmpl.marker_set
     trial = read_c3d(shared_path("aml_kneeltoprone_labelled.c3d"))
@@ -417,6 +424,9 @@ def test_custom_marker_set_aml62_self():
     sc = score(res.assignment, truth, x, ms)
     assert sc.correct >= CORRECT_MIN, str(sc)
     assert sc.false <= FALSE_MAX, str(sc)
+    monkeypatch.setattr(template_mod, "_principal_directions", lambda cov: np.linalg.eigh(cov)[1][..., :, 2])
+    again = label_trial(x, tmpl, rate_hz=trial.rate_hz)
+    np.testing.assert_array_equal(again.assignment, res.assignment)
 
 
 def test_real_unlabeled_aml_trial_is_labeled_plausibly():

@@ -589,3 +589,31 @@ def test_extras_round_trip_and_validation(extras_case):
             Template.from_dict(d2, source="model.json")
     with pytest.raises(TemplateError, match=r"extra_points_mm: expected shape \(150, n_extra, 3\)"):
         build_template(p, marker_set=CMU, extra_points_mm=extra[:-1])
+
+
+def test_principal_directions_match_lapack():
+    """side_coordinates' closed-form principal direction agrees with LAPACK's eigh (up to
+    sign) on spread, flat, collinear, two-point, single-point and coincident point sets."""
+    from kdlabel.engine.template import _principal_directions
+
+    rng = np.random.default_rng(5)
+    n = 4000
+    x = rng.normal(size=(n, 4, 3)) * rng.uniform(0.1, 100.0, (n, 1, 3))
+    x[::7, 3] = 0.0
+    x[::11, 2:] = 0.0
+    x[::13, 1:] = 0.0
+    x[::17] = x[::17, :1]
+    x[::19, :, 2] = 0.0
+    x[::23] = x[::23, :, :1] * np.array([1.0, 2.0, -0.5])        # collinear
+    d0 = x - x.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", d0, d0)
+    got = _principal_directions(cov)
+    w, v = np.linalg.eigh(cov)
+    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 1.0, atol=1e-12)
+    distinct = (w[:, 2] - w[:, 1]) > 1e-6 * np.maximum(w[:, 2], 1e-300)
+    assert distinct.sum() > 0.9 * n
+    np.testing.assert_allclose(np.abs((got * v[..., 2]).sum(-1))[distinct], 1.0, atol=1e-9)
+    # Where the largest eigenvalue is repeated (a zero matrix: one point), LAPACK's answer.
+    zero = ~cov.reshape(n, -1).any(axis=1)
+    assert zero.any()
+    np.testing.assert_array_equal(got[zero], v[zero][..., 2])
