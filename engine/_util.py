@@ -85,3 +85,13 @@ def nansum(x, axis: int = 0):
 
     x = np.asarray(x, dtype=float)
     return np.where(np.isnan(x), 0.0, x).sum(axis=axis)
+
+
+def take_points(points_mm, frames, columns):
+    """``points_mm[frames, columns]`` of an (n_frames, n_columns, 3) array, shape
+    ``broadcast(frames, columns).shape + (3,)``: by flat indices and ``np.take``, several
+    times faster than fancy indexing on the engine's large, mostly empty arrays."""
+    import numpy as np
+
+    p = np.ascontiguousarray(points_mm)
+    return np.take(p.reshape(-1, 3), np.asarray(frames) * p.shape[1] + np.asarray(columns), axis=0)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from ._util import nan_mean_std, nanmedian, quiet_nan
+from ._util import nan_mean_std, nanmedian, quiet_nan, take_points
 from .rigid import fit_transform, apply_transform
 from .stats import DistanceStats
 
@@ -126,9 +126,7 @@ def find_fragments(points_mm: np.ndarray, *, max_jump_mm: float | None = None) -
         # Steps of the samples present in consecutive frames only (most columns of a
         # fragmented file are empty at any time).
         f, c = np.nonzero(present[1:] & present[:-1])
-        flat = p.reshape(-1, 3)
-        lin = f * n_cols + c                  # np.take of flat indices: faster than p[f, c]
-        d = np.take(flat, lin + n_cols, axis=0) - np.take(flat, lin, axis=0)
+        d = take_points(p, f + 1, c) - take_points(p, f, c)
         jump = np.sqrt((d * d).sum(-1)) > max_jump_mm
         begin[f[jump] + 1, c[jump]] = True
     # Column-major numbering: fragments of one column are consecutive.
@@ -231,8 +229,6 @@ def _end_partners(p, frags: Fragments, n_frames, hist, n_partners, partner_std_m
     t0s = frags.stop[ends] - 1
     los = np.maximum(frags.start[ends], t0s - hist + 1)
     cols_k = frags.column[ends]
-    n_cols = p.shape[1]
-    flat = p.reshape(-1, 3)
     alive = []
     for t0, ck in zip(t0s.tolist(), cols_k.tolist()):
         ca = np.flatnonzero(idm[t0] >= 0)
@@ -249,9 +245,8 @@ def _end_partners(p, frags: Fragments, n_frames, hist, n_partners, partner_std_m
         fr = los[rows, None] + np.arange(int(span.max()))[None]                   # (B, H)
         fr_ok = fr <= t0s[rows, None]
         fr = np.where(fr_ok, fr, t0s[rows, None])
-        # np.take of flat indices: several times faster than p[fr, cols] on these shapes.
-        x = np.take(flat, fr[:, :, None] * n_cols + np.maximum(cols, 0)[:, None, :], axis=0)   # (B, H, C, 3)
-        x -= np.take(flat, fr * n_cols + cols_k[rows, None], axis=0)[:, :, None]
+        x = take_points(p, fr[:, :, None], np.maximum(cols, 0)[:, None, :])                 # (B, H, C, 3)
+        x -= take_points(p, fr, cols_k[rows, None])[:, :, None]
         d = np.sqrt(np.einsum("bfci,bfci->bfc", x, x))
         d[~fr_ok[:, :, None] | (cols < 0)[:, None, :]] = np.nan
         _, sds, cnts = nan_mean_std(d, axis=1)                                     # (B, C)
@@ -418,9 +413,7 @@ def tracks_points(points_mm: np.ndarray, frags: Fragments, track: np.ndarray) ->
     tmap = np.where(frags.id_map >= 0, track[np.maximum(frags.id_map, 0)], -1)
     out = np.full((p.shape[0], n_tracks, 3), np.nan)
     f, c = np.nonzero(tmap >= 0)
-    # Flat indices and np.take: several times faster than out[f, tmap[f, c]] = p[f, c].
-    out.reshape(-1, 3)[f * n_tracks + tmap[f, c]] = np.take(np.ascontiguousarray(p).reshape(-1, 3),
-                                                            f * p.shape[1] + c, axis=0)
+    out.reshape(-1, 3)[f * n_tracks + tmap[f, c]] = take_points(p, f, c)      # out[f, tmap[f, c]] = p[f, c]
     return out, tmap
 
 
@@ -584,10 +577,8 @@ def _screen_equal_distances(q, seen, items, strict_mm):
         np.zeros(pos.shape, dtype=int)
     rp = rp_items[owner]                                                        # (G, F)
     tau = ((0.1 + strict_mm * np.sqrt(n_ro)) * (1.0 + 1e-9))[owner]
-    n = q.shape[1]
-    flat = np.ascontiguousarray(q).reshape(-1, 3)
-    dp = np.linalg.norm(np.take(flat, rp[:, :, None] * n + members[:, None, :], axis=0)
-                        - np.take(flat, rp * n + os_[:, None], axis=0)[:, :, None], axis=-1)   # (G, F, S)
+    dp = np.linalg.norm(take_points(q, rp[:, :, None], members[:, None, :])
+                        - take_points(q, rp, os_[:, None])[:, :, None], axis=-1)              # (G, F, S)
     slot = np.arange(width)
     inside = slot[None] < size[:, None]
     with np.errstate(invalid="ignore"):

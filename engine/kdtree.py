@@ -120,25 +120,17 @@ def _leaves(node: _Node, out: list):
 
 
 def _replay(node: _Node, points: np.ndarray, idx: np.ndarray, out: list):
-    if node.axis < 0:
-        out.append(int(idx[0]))
-        return
-    order = idx[np.argsort(points[idx, node.axis], kind="stable")]
-    _replay(node.left, points, order[:node.n_left], out)
-    _replay(node.right, points, order[node.n_left:], out)
-
-
-def _replay_batch(node: _Node, points: np.ndarray, idx: np.ndarray, out: list):
-    """:func:`_replay` of R point sets at once: points (R, m, 3), idx (R, s); appends, leaf
-    by leaf, the (R,) point of every set (a node's subsets have one size in every set, so
-    each split is one stable argsort of all of them)."""
+    """The template's tree structure replayed on R acquired point sets at once: points
+    (R, m, 3), idx (R, s) the points at this node; appends, leaf by leaf, the (R,) point
+    of every set (a node's subsets have one size in every set, so each split is one stable
+    argsort of all of them)."""
     if node.axis < 0:
         out.append(idx[:, 0])
         return
     vals = np.take_along_axis(points[:, :, node.axis], idx, axis=1)
     order = np.take_along_axis(idx, np.argsort(vals, axis=1, kind="stable"), axis=1)
-    _replay_batch(node.left, points, order[:, :node.n_left], out)
-    _replay_batch(node.right, points, order[:, node.n_left:], out)
+    _replay(node.left, points, order[:, :node.n_left], out)
+    _replay(node.right, points, order[:, node.n_left:], out)
 
 
 class LocalKDTree:
@@ -206,10 +198,10 @@ class LocalKDTree:
         if a.shape != (self.m, 3):
             raise ValueError(f"acquired_mm: expected shape ({self.m}, 3) like the template, got {a.shape}")
         aligned = self.align(a, twist_rad=twist_rad, flip=flip)
-        out: list[int] = []
-        _replay(self._root, aligned, np.arange(self.m), out)
+        out: list = []
+        _replay(self._root, aligned[None], np.arange(self.m)[None], out)
         perm = np.empty(self.m, dtype=int)
-        perm[self.leaf_order_] = out
+        perm[self.leaf_order_] = np.concatenate(out)
         return perm
 
     def candidates(self, acquired_mm: np.ndarray, *, n_twists: int = 12, flips: bool = True) -> list[np.ndarray]:
@@ -239,7 +231,7 @@ class LocalKDTree:
         # Every twist and flip replayed at once (the same leaves as one by one).
         al = np.stack(aligned)                                                 # (R, m, 3)
         leaves: list = []
-        _replay_batch(self._root, al, np.broadcast_to(np.arange(self.m), (al.shape[0], self.m)), leaves)
+        _replay(self._root, al, np.broadcast_to(np.arange(self.m), (al.shape[0], self.m)), leaves)
         perms = np.empty((al.shape[0], self.m), dtype=int)
         perms[:, self.leaf_order_] = np.stack(leaves, axis=1)
         seen, out = set(), []

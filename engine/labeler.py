@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._util import quiet_nan
+from ._util import quiet_nan, take_points
 
 from .fragments import (Fragments, computed_tracks, find_fragments, remove_duplicates, stitch_fragments,
                         tracks_points)
@@ -604,7 +604,7 @@ class _Samples:
         # (find_fragments' id_map is column-major: its transpose is contiguous.)
         self.f, self.c = f, c
         self.fid = np.take(frags.id_map.T, c * frags.id_map.shape[0] + f).astype(np.int64)
-        self.x = np.take(np.ascontiguousarray(points).reshape(-1, 3), f * points.shape[1] + c, axis=0)
+        self.x = take_points(points, f, c)
         self.start = np.searchsorted(self.fid, np.arange(frags.n))
         self.count = np.diff(np.append(self.start, self.fid.size))
 
@@ -631,9 +631,9 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     ``last``, when given, receives the last prediction made and the
     assignment, labeled points and model it was made from (``"assign"``,
     ``"lab"``, ``"pred"``, ``"model"``), for :func:`_sample_confidence` to
-    reuse. ``start``: the caller's ``(assign, lab)`` of these very labels
-    (``_assignment`` and ``_gather`` of them), or ``(assign, lab, pred)`` with
-    ``pred = model.predict(lab)``, used for the first round.
+    reuse. ``start``: the caller's ``(assign, lab, pred)`` of these very labels
+    (``_assignment`` and ``_gather`` of them, ``model.predict(lab)``), used for the
+    first round.
     """
     o = options
     n_frames = points.shape[0]
@@ -646,18 +646,12 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     lab_prev = pred = None
     for it in range(o.max_iter):
         if it == 0 and start is not None:
-            assign, lab_now = start[:2]
-            pred = start[2] if len(start) > 2 else None
+            assign, lab_now, pred = start
         else:
             assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
             lab_now = _gather(points, assign)
-        if it == 0 and pred is not None:
-            pass                                   # the caller's prediction of these labels
-        elif pred is None:
-            pred = model.predict(lab_now)
-        else:
             # Only predictions whose partners changed since the last round are made again.
-            pred = model.predict_update(lab_now, lab_prev, pred)
+            pred = model.predict(lab_now) if pred is None else model.predict_update(lab_now, lab_prev, pred)
         lab_prev = lab_now
         if last is not None:
             last.update(assign=assign, lab=lab_now, pred=pred, model=model)
@@ -865,13 +859,10 @@ def _assignment(frags: Fragments, frag_label, frag_conf, n_frames, n_markers):
 
 
 def _gather(points, assign):
-    """(n_frames, n_markers, 3) positions of the assigned columns, NaN where none (flat
-    indices and np.take: several times faster than fancy indexing on these shapes)."""
-    n_cols = points.shape[1]
+    """(n_frames, n_markers, 3) positions of the assigned columns, NaN where none."""
     lin = np.flatnonzero(assign >= 0)
-    src = lin // assign.shape[1] * n_cols + assign.ravel()[lin]
     out = np.full(assign.shape + (3,), np.nan)
-    out.reshape(-1, 3)[lin] = np.take(np.ascontiguousarray(points).reshape(-1, 3), src, axis=0)
+    out.reshape(-1, 3)[lin] = take_points(points, lin // assign.shape[1], assign.ravel()[lin])
     return out
 
 

@@ -1299,9 +1299,9 @@ class _Matcher:
         # Hypotheses grouped by the template markers they assign, groups in order of appearance.
         code = assigned @ (1 << np.arange(len(keys), dtype=np.int64))
         _, first, inv = np.unique(code, return_index=True, return_inverse=True)
-        # The prefilter's totals of all groups, in order of appearance; the kept ones in
-        # (stable) order of total, as items (total, base, idx, row in group, hypothesis).
-        tots, bases, rows_g, idxs = [], [], [], []
+        # The prefilter's totals of all groups, in order of appearance; the best (a stable
+        # sort of the totals) are scored in full, grouped by pattern again.
+        tots, rows_g, idxs = [], [], []
         for g in np.argsort(first, kind="stable"):
             rows = np.flatnonzero(inv.ravel() == g)
             pattern = assigned[rows[0]]
@@ -1311,52 +1311,46 @@ class _Matcher:
             base, proxy = self._cheap_costs(sm, var, idx_l, trs, place, anchor_tracks, scale, missing_all[rows],
                                             free_scale=root)
             tots.append(base + proxy)
-            bases.append(base)
             rows_g.append(rows)
             idxs.append(idx)
         tot = np.concatenate(tots)
-        base_all = np.concatenate(bases)
         row_all = np.concatenate(rows_g)
         grp = np.repeat(np.arange(len(idxs)), [r.size for r in rows_g])
-        pos = np.concatenate([np.arange(r.size) for r in rows_g])
         if np.isnan(tot).any():          # as Python's sort of the floats would order them
             order = sorted(range(tot.size), key=lambda i: float(tot[i]))
         else:
             order = np.argsort(tot, kind="stable").tolist()
-
-        def item(i):
-            return (float(tot[i]), float(base_all[i]), idxs[grp[i]], int(pos[i]), hyps[row_all[i]])
-
         n_keep = o.full_score_root if root else o.full_score
-        keep = [item(i) for i in order[:n_keep]]
+        keep = order[:n_keep]
         if root and self.absent_pass:
             # The prefilter cannot see the whole-body fit, which is what tells a pelvis without
             # one of its markers from four points of a forearm: every pattern of absent markers
             # gets some full scorings of its own.
-            seen = set(order[:n_keep])
+            seen = set(keep)
             per: dict = {}
             for i in order:
                 n_per = per.get(grp[i], 0)
                 if n_per < o.full_score_root_pattern:
                     per[grp[i]] = n_per + 1
                     if i not in seen:
-                        keep.append(item(i))
+                        keep.append(i)
                         seen.add(i)
-        groups2 = {}
-        for item in keep:
-            groups2.setdefault(item[2], []).append(item)
+        groups2: dict = {}
+        for i in keep:
+            groups2.setdefault(idxs[grp[i]], []).append(i)
         out = []
-        for idx, items in groups2.items():
-            body = np.full(len(items), np.nan)
+        for idx, kept in groups2.items():
+            body = np.full(len(kept), np.nan)
             idx_l = list(idx)
-            trs = np.array([[it[4][i] for i in idx_l] for it in items], dtype=int)
+            items = [hyps[row_all[i]] for i in kept]
+            trs = np.array([[h[i] for i in idx_l] for h in items], dtype=int)
             w = np.where(var[idx_l], o.variable_weight, 1.0)
             shape_c, side_c, fits = self._shape_costs(sm, idx_l, trs, w, scale, parent_c, order_ref)
             if self._turn is not None and fits is not None:
                 shape_c = shape_c + self._turn_costs(fits[0])
             # The similarity fit has its own scale (two bony markers always fit exactly);
             # the distances at the subject's scale (the prefilter's proxy) count too.
-            total = np.array([it[0] for it in items]) + shape_c + side_c
+            total = tot[kept] + shape_c + side_c
             if len(sm.extras_dist_mm):
                 total = total + self._extras_costs(sm, idx_l, trs, scale)
             if root and fits is not None:
@@ -1367,7 +1361,7 @@ class _Matcher:
                     s_h = nanmedian(fits[2], axis=1)
                     z = np.log(np.maximum(s_h, 1e-6) / self.scale0) / o.scale_prior_rel
                     total = total + o.scale_prior_weight * _rho(z ** 2)
-            out += [(float(total[a]), float(shape_c[a]), items[a][4], float(body[a])) for a in range(len(items))]
+            out += [(float(total[a]), float(shape_c[a]), items[a], float(body[a])) for a in range(len(items))]
         out.sort(key=lambda z: z[0])
         return out
 

@@ -6,7 +6,7 @@ import warnings
 
 import numpy as np
 
-from kdlabel.engine._util import nan_mean_std, nanmedian
+from kdlabel.engine._util import nan_mean_std, nanmean, nanmedian, nansum, take_points
 
 
 def test_nanmedian_equals_numpy_on_random_shapes_gaps_and_infinities():
@@ -47,3 +47,30 @@ def test_nan_mean_std_equals_numpy_with_gaps_and_empty_slices():
         np.testing.assert_allclose(mu[~np.isnan(mu)], want_mu[~np.isnan(want_mu)], rtol=1e-12)
         np.testing.assert_allclose(sd[~np.isnan(sd)], want_sd[~np.isnan(want_sd)], rtol=1e-9, atol=1e-12)
         np.testing.assert_array_equal(cnt, (~np.isnan(x)).sum(axis=axis))
+
+
+def test_nanmean_and_nansum_equal_numpy_bit_for_bit():
+    """The engine's nanmean/nansum give numpy's values exactly (the costs built on them must
+    not move), on random shapes, axes, gaps, all-missing slices and keepdims."""
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        shape = tuple(int(v) for v in rng.integers(1, 7, size=rng.integers(1, 4)))
+        x = rng.normal(0.0, 100.0, size=shape)
+        x[rng.random(shape) < rng.random()] = np.nan
+        axis = int(rng.integers(0, len(shape)))
+        keep = bool(rng.random() < 0.5)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            want = np.nanmean(x, axis=axis, keepdims=keep)
+        np.testing.assert_array_equal(nanmean(x, axis=axis, keepdims=keep), want)
+        np.testing.assert_array_equal(nansum(x, axis=axis), np.nansum(x, axis=axis))
+
+
+def test_take_points_is_fancy_indexing():
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(30, 11, 3))
+    p[rng.random((30, 11)) < 0.5] = np.nan
+    f = rng.integers(0, 30, size=(4, 5))
+    c = rng.integers(0, 11, size=(1, 5))
+    np.testing.assert_array_equal(take_points(p, f, c), p[f, c])
+    np.testing.assert_array_equal(take_points(p[:, ::2], f, c // 2), p[:, ::2][f, c // 2])   # not contiguous
