@@ -32,6 +32,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 #: Shared real data: ``<repo>/../shared/data/c3d`` unless ``KDLABEL_SHARED_DATA`` says otherwise.
 SHARED_C3D_DIR = Path(os.environ.get("KDLABEL_SHARED_DATA", REPO_ROOT.parent / "shared" / "data" / "c3d"))
 PLB4_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "plb4.toml"
+AUC23_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "auc23.toml"
 
 
 @dataclass(frozen=True)
@@ -39,8 +40,8 @@ class TrialSpec:
     """One benchmark trial: the shared file and the model that labels it."""
 
     name: str
-    model: str  # key of the models dict: "cmu", "pig" or "plb4"
-    group: str  # "CMU", "PiG" or "PLB4" (table grouping)
+    model: str  # key of the models dict: "cmu", "pig", "plb4" or "auc23"
+    group: str  # "CMU", "PiG", "PLB4" or "AUC" (table grouping)
 
     @property
     def file(self) -> str:
@@ -57,6 +58,7 @@ TRIALS: tuple[TrialSpec, ...] = (
     TrialSpec("pig_BELT_C_motion", "pig", "PiG"),
     TrialSpec("pycgm_test_movement", "pig", "PiG"),
     TrialSpec("vicon_PLB4_walk", "plb4", "PLB4"),
+    TrialSpec("qtm_auc_dynamic", "auc23", "AUC"),
 )
 TRIALS_BY_NAME = {t.name: t for t in TRIALS}
 
@@ -112,7 +114,9 @@ def prepare_models(workdir: str | os.PathLike, needed: set[str], *, builtin: boo
     * ``cmu``: built from ``cmu_02_05`` with marker set ``cmu41`` (``--builtin``: ``cmu41``);
     * ``pig``: the built-in ``pig``;
     * ``plb4``: built from ``vicon_PLB4_static`` with ``examples/markersets/plb4.toml``
-      (there is no built-in PLB4 model, so also with ``--builtin``).
+      (there is no built-in PLB4 model, so also with ``--builtin``);
+    * ``auc23``: built from ``qtm_auc_static`` with ``examples/markersets/auc23.toml``
+      (likewise).
 
     Built-in templates are generated on first use (seconds); they are loaded
     once here so that the timed runs find them cached.
@@ -140,6 +144,11 @@ def prepare_models(workdir: str | os.PathLike, needed: set[str], *, builtin: boo
             build_model(shared_file("vicon_PLB4_static.c3d"), marker_set_spec=str(PLB4_MARKER_SET),
                         out_path=out)
             models[key] = {"spec": out, "how": "plb4.toml built from vicon_PLB4_static"}
+        elif key == "auc23":
+            out = os.path.join(workdir, "model_auc23_static.json")
+            build_model(shared_file("qtm_auc_static.c3d"), marker_set_spec=str(AUC23_MARKER_SET),
+                        out_path=out)
+            models[key] = {"spec": out, "how": "auc23.toml built from qtm_auc_static"}
         else:
             raise ValueError(f"unknown model key {key!r}")
     return models

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """The paper's Table 1 on the shared real trials: labeled frames, ours vs the similarity k-d tree.
 
-For every trial (the CMU trials, the PiG trials, PLB4 walk) the labeler is
+For every trial (the CMU trials, the PiG trials, PLB4 walk, the Qualisys AUC walk) the labeler is
 given an unlabeled copy of the recorded trial, written to a temporary C3D:
 labels replaced by ``*0 .. *n``, point columns shuffled, declared model
 outputs (angles, forces ...) left out (``_common.write_unlabeled_copy``);
@@ -27,8 +27,9 @@ the model's marker set; positions within 0.5 mm):
 Models are those of ``offline.py``: the cmu41 model built from cmu_02_05
 (so cmu_02_05 is labeled with a model of its own subject), the built-in
 ``pig``, and the PLB4 model built from vicon_PLB4_static with
-``examples/markersets/plb4.toml``; ``--builtin`` uses the built-in ``cmu41``
-for the CMU trials (PLB4 has no built-in model: still the built one).
+``examples/markersets/plb4.toml``, and the AUC model built from qtm_auc_static
+with ``examples/markersets/auc23.toml``; ``--builtin`` uses the built-in ``cmu41``
+for the CMU trials (PLB4 and AUC have no built-in model: still the built ones).
 
 Usage::
 

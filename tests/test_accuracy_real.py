@@ -406,6 +406,30 @@ def test_custom_marker_set_plb4_walk():
     assert on_other_marker.sum() <= FALSE_MAX * lab.sum(), msg
 
 
+@pytest.mark.parametrize("fragmented", [False, True], ids=["recorded", "fragmented"])
+@pytest.mark.parametrize("template_source, trial_name", [
+    ("qtm_auc_static.c3d", "qtm_auc_dynamic.c3d"),
+    ("qtm_auc_dynamic.c3d", "qtm_auc_static.c3d"),
+], ids=["walk<-static", "static<-walk"])
+def test_custom_marker_set_auc23_qualisys(template_source, trial_name, fragmented):
+    """Qualisys lower-body set (examples/markersets/auc23.toml): template from the static,
+    labeling the 1.7 s walk, and the other way round. The static carries six medial knee,
+    ankle and toe markers the set does not name: they stay unlabeled (any label on them is
+    false)."""
+    tmpl = _custom_model("auc23.toml", template_source)
+    ms = tmpl.marker_set
+    trial = read_c3d(shared_path(trial_name))
+    col_marker = truth_markers(trial.names, ms)
+    assert (col_marker < 0).sum() == (6 if trial_name == "qtm_auc_static.c3d" else 0)
+    x, truth = unlabeled_input(trial.points_mm, col_marker, rate_hz=trial.rate_hz, seed=0,
+                               fragmented=fragmented)
+    res = label_trial(x, tmpl, rate_hz=trial.rate_hz)
+    sc = score(res.assignment, truth, x, ms)
+    msg = f"{trial_name} with template {template_source}: {sc}; false {sc.per_marker_false}"
+    assert sc.correct >= CORRECT_MIN, msg
+    assert sc.false <= FALSE_MAX, msg
+
+
 def test_custom_marker_set_aml62_self(monkeypatch):
     """62-marker AML set: template from aml_kneeltoprone_labelled, labeling that trial with its
     labels hidden (fragmented, shuffled).

@@ -148,6 +148,7 @@ def test_load_marker_set_errors(tmp_path):
 EXAMPLE_FILES = {
     "plb4.toml": ("vicon_PLB4_walk.c3d", 37),
     "aml62.toml": ("aml_kneeltoprone_labelled.c3d", 62),
+    "auc23.toml": ("qtm_auc_dynamic.c3d", 23),
 }
 
 
