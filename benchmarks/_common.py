@@ -33,6 +33,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 SHARED_C3D_DIR = Path(os.environ.get("KDLABEL_SHARED_DATA", REPO_ROOT.parent / "shared" / "data" / "c3d"))
 PLB4_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "plb4.toml"
 AUC23_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "auc23.toml"
+VICON53_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "vicon53.toml"
 
 
 @dataclass(frozen=True)
@@ -40,8 +41,8 @@ class TrialSpec:
     """One benchmark trial: the shared file and the model that labels it."""
 
     name: str
-    model: str  # key of the models dict: "cmu", "pig", "plb4" or "auc23"
-    group: str  # "CMU", "PiG", "PLB4" or "AUC" (table grouping)
+    model: str  # key of the models dict: "cmu", "pig", "plb4", "auc23" or "vicon53"
+    group: str  # "CMU", "PiG", "PLB4", "AUC" or "V53" (table grouping)
 
     @property
     def file(self) -> str:
@@ -59,6 +60,7 @@ TRIALS: tuple[TrialSpec, ...] = (
     TrialSpec("pycgm_test_movement", "pig", "PiG"),
     TrialSpec("vicon_PLB4_walk", "plb4", "PLB4"),
     TrialSpec("qtm_auc_dynamic", "auc23", "AUC"),
+    TrialSpec("vicon53_squat", "vicon53", "V53"),
 )
 TRIALS_BY_NAME = {t.name: t for t in TRIALS}
 
@@ -116,7 +118,9 @@ def prepare_models(workdir: str | os.PathLike, needed: set[str], *, builtin: boo
     * ``plb4``: built from ``vicon_PLB4_static`` with ``examples/markersets/plb4.toml``
       (there is no built-in PLB4 model, so also with ``--builtin``);
     * ``auc23``: built from ``qtm_auc_static`` with ``examples/markersets/auc23.toml``
-      (likewise).
+      (likewise);
+    * ``vicon53``: built from ``vicon53_squat`` itself (the only trial of its subject) with
+      ``examples/markersets/vicon53.toml`` (likewise).
 
     Built-in templates are generated on first use (seconds); they are loaded
     once here so that the timed runs find them cached.
@@ -149,6 +153,11 @@ def prepare_models(workdir: str | os.PathLike, needed: set[str], *, builtin: boo
             build_model(shared_file("qtm_auc_static.c3d"), marker_set_spec=str(AUC23_MARKER_SET),
                         out_path=out)
             models[key] = {"spec": out, "how": "auc23.toml built from qtm_auc_static"}
+        elif key == "vicon53":
+            out = os.path.join(workdir, "model_vicon53_squat.json")
+            build_model(shared_file("vicon53_squat.c3d"), marker_set_spec=str(VICON53_MARKER_SET),
+                        out_path=out)
+            models[key] = {"spec": out, "how": "vicon53.toml built from vicon53_squat (its own subject)"}
         else:
             raise ValueError(f"unknown model key {key!r}")
     return models

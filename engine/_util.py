@@ -95,3 +95,24 @@ def take_points(points_mm, frames, columns):
 
     p = np.ascontiguousarray(points_mm)
     return np.take(p.reshape(-1, 3), np.asarray(frames) * p.shape[1] + np.asarray(columns), axis=0)
+
+
+def nanquantile(x, q: float, axis: int = -1):
+    """``np.nanquantile(x, q, axis=axis)`` (linear interpolation, numpy's default) by one
+    sort (NaN sorts last), several times faster on the engine's small arrays; all-NaN
+    slices give NaN, silently."""
+    import numpy as np
+
+    x = np.asarray(x, dtype=float)
+    v = np.moveaxis(np.sort(x, axis=axis), axis, -1)
+    if v.shape[-1] == 0:
+        return np.full(v.shape[:-1], np.nan)
+    cnt = (~np.isnan(v)).sum(axis=-1)
+    pos = q * np.maximum(cnt - 1, 0)
+    lo = np.floor(pos).astype(int)
+    hi = np.minimum(lo + 1, np.maximum(cnt - 1, 0))
+    a = np.take_along_axis(v, lo[..., None], axis=-1)[..., 0]
+    b = np.take_along_axis(v, hi[..., None], axis=-1)[..., 0]
+    t = pos - lo
+    out = np.where(t >= 0.5, b - (b - a) * (1 - t), a + (b - a) * t)
+    return np.where(cnt > 0, out, np.nan)

@@ -619,7 +619,7 @@ class _Samples:
 
 def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: SubjectModel, n_markers,
                       options: LabelOptions, samples: _Samples | None = None, last: dict | None = None,
-                      start=None):
+                      start=None, keep=None):
     """Rounds of: predict every marker from the labeled ones, give unlabeled fragments the label they fit.
 
     A labeled fragment whose samples stray far from its prediction is
@@ -633,7 +633,9 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
     ``"lab"``, ``"pred"``, ``"model"``), for :func:`_sample_confidence` to
     reuse. ``start``: the caller's ``(assign, lab, pred)`` of these very labels
     (``_assignment`` and ``_gather`` of them, ``model.predict(lab)``), used for the
-    first round.
+    first round. ``keep``: (n_fragments,) bool, fragments never unlabeled here (those
+    :func:`_assign_segments` labeled: their segment mates vouch for them where the
+    subject model's partners, rigid with them while the subject stood still, may not).
     """
     o = options
     n_frames = points.shape[0]
@@ -666,6 +668,8 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
             with np.errstate(invalid="ignore", divide="ignore"):
                 mean_d = tot / cnt
             bad = (frag_label >= 0) & (cnt >= 3) & (mean_d > reject[np.maximum(frag_label, 0)])
+            if keep is not None:
+                bad &= ~keep
             if bad.any():
                 frag_label[bad] = -1
                 frag_conf[bad] = 0.0
@@ -716,8 +720,9 @@ def _assign_fragments(points, frags: Fragments, frag_label, frag_conf, model: Su
 
 
 def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: Template,
-                     options: LabelOptions) -> bool:
-    """Label whole segments that reappear unlabeled; returns whether any fragment was labeled.
+                     options: LabelOptions) -> np.ndarray:
+    """Label whole segments that reappear unlabeled; returns the fragments labeled
+    ((n_fragments,) bool).
 
     A marker is predicted from labeled partners; when a whole segment is
     lost and comes back (a foot hidden behind the other leg), its markers are
@@ -733,9 +738,10 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
     ms = template.marker_set
     n_frames = points.shape[0]
     n_markers = ms.n_markers
+    done = np.zeros(frags.n, dtype=bool)
     unl0 = np.flatnonzero((frag_label < 0) & (frags.length >= o.segment_min_frames))
-    if unl0.size < 3:
-        return False
+    if unl0.size < 2:
+        return done
     assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
     lab = _gather(points, assign)
     rows = np.flatnonzero((assign >= 0).sum(axis=1) >= 3)
@@ -745,27 +751,24 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
     rigid = np.where(np.isnan(sd), False, sd <= o.segment_rigid_mm)
     learned = (~np.isnan(lab[rows][..., 0])).sum(axis=0) >= o.segment_min_frames     # (n_markers,)
     pd, ps = _pair_distances(points, frags, unl0, o.segment_min_frames)
-    changed = False
     for seg in ms.segments:
         idx = [m for m in ms.segment_indices(seg.name) if learned[m]]
         if len(idx) < 3:
             continue
         left = np.flatnonzero(frag_label[unl0] < 0)          # still unlabeled, into unl0
-        if left.size < 3:
+        if left.size < 2:
             break
         got = _fit_segment(points, frags, unl0[left], pd[np.ix_(left, left)], ps[np.ix_(left, left)], idx,
                            assign, lab, mean, sd, rigid, ms, o)
-        if got is None:
-            continue
-        for m, k in got.items():
+        for m, k in got:
             fr = slice(frags.start[k], frags.stop[k])
             if (assign[fr, m] >= 0).any():
                 continue
             frag_label[k], frag_conf[k] = m, 0.5
             assign[fr, m] = frags.column[k]
-            changed = True
+            done[k] = True
         lab = _gather(points, assign)
-    return changed
+    return done
 
 
 def _pair_distances(points, frags: Fragments, ks, min_frames):
@@ -781,7 +784,8 @@ def _pair_distances(points, frags: Fragments, ks, min_frames):
 
 
 def _fit_segment(points, frags, unl, pd, ps, idx, assign, lab, mean, sd, rigid, ms, o):
-    """The unique assignment {marker: fragment} of >= 3 of a segment's markers (see _assign_segments).
+    """The unique assignments of >= 3 of a segment's markers to fragments, or of two that a
+    labeled marker of the segment confirms (see _assign_segments), as (marker, fragment) pairs.
 
     pd, ps : (len(unl), len(unl)) pair distances of the candidate fragments (_pair_distances)."""
     def tol(a, b):
@@ -789,30 +793,39 @@ def _fit_segment(points, frags, unl, pd, ps, idx, assign, lab, mean, sd, rigid, 
 
     start, stop = frags.start[unl], frags.stop[unl]
     u = unl.size
+    in_seg = set(idx)
     # Which fragment may be which marker: the marker is not labeled in its frames, and it keeps
-    # its distances to the labeled markers it is rigid with (at least one such anchor).
+    # its distances to the labeled markers of other segments it is rigid with (at least one such
+    # anchor), or (mate[i, c]) to the labeled markers of the segment itself.
     fit = np.zeros((len(idx), u), dtype=bool)
+    mate = np.zeros((len(idx), u), dtype=bool)
     for i, m in enumerate(idx):
-        anchors = [a for a in np.flatnonzero(rigid[m]) if a not in idx]
+        anchors = np.flatnonzero(rigid[m])
         for c in range(u):
             fr = slice(start[c], stop[c])
             if (assign[fr, m] >= 0).any():
                 continue
             x = points[fr, frags.column[unl[c]]]
-            n_ok = n_bad = 0
+            n_ok, n_bad = [0, 0], [0, 0]                  # [other anchors, segment mates]
             for a in anchors:
                 seen = ~np.isnan(lab[fr, a, 0])
                 if seen.sum() < o.segment_min_frames:
                     continue
                 d = np.linalg.norm(x[seen] - lab[fr, a][seen], axis=-1)
+                own = int(int(a) in in_seg)
                 if (abs(float(d.mean()) - mean[m, a]) <= tol(m, a)
                         and float(d.std()) <= max(o.segment_rigid_mm, 2.0 * sd[m, a])):
-                    n_ok += 1
+                    n_ok[own] += 1
                 else:
-                    n_bad += 1
+                    n_bad[own] += 1
             # Most anchors agree (a marker rigid with another over the labeled frames may not be
-            # over these).
-            fit[i, c] = n_ok >= 1 and n_ok >= n_bad
+            # over these). The segment's own labeled markers, by a strict majority: in a trial
+            # that stands still while the subject model learns, everything looks rigid with
+            # everything (vicon53_squat: the sternum's fragment kept T10's distance for the
+            # clavicle's, not C7's).
+            fit[i, c] = n_ok[0] >= 1 and n_ok[0] >= n_bad[0]
+            mate[i, c] = n_ok[1] > n_bad[1]
+    use = fit | mate
     best, found = [], []
 
     def ok_pair(i, c, i2, c2):
@@ -825,10 +838,14 @@ def _fit_segment(points, frags, unl, pd, ps, idx, assign, lab, mean, sd, rigid, 
         if len(found) > 50:
             return
         if i == len(idx):
-            if sum(c >= 0 for c in chosen) >= 3:
+            k = [(i2, c) for i2, c in enumerate(chosen) if c >= 0]
+            # Three fragments, or two that the labeled markers of the segment confirm (a sternum
+            # and clavicle back together while C7 and T10 stayed labeled).
+            if ((len(k) >= 3 and all(fit[i2, c] for i2, c in k))
+                    or (len(k) == 2 and all(mate[i2, c] for i2, c in k))):
                 found.append(tuple(chosen))
             return
-        for c in np.flatnonzero(fit[i]):
+        for c in np.flatnonzero(use[i]):
             if c in chosen:
                 continue
             if all(ok_pair(i, c, i2, c2) for i2, c2 in enumerate(chosen) if c2 >= 0):
@@ -836,13 +853,16 @@ def _fit_segment(points, frags, unl, pd, ps, idx, assign, lab, mean, sd, rigid, 
         rec(i + 1, chosen + [-1])
 
     rec(0, [])
-    if not found:
-        return None
+    # The segment may come back more than once (at the start and at the end of a trial): an
+    # assignment is kept when no other one over overlapping frames assigns as many fragments.
     size = [sum(c >= 0 for c in f) for f in found]
-    top = [f for f, n in zip(found, size) if n == max(size)]
-    if len(top) != 1:
-        return None
-    return {idx[i]: int(unl[c]) for i, c in enumerate(top[0]) if c >= 0}
+    span = [(min(start[c] for c in f if c >= 0), max(stop[c] for c in f if c >= 0)) for f in found]
+    out = []
+    for a, f in enumerate(found):
+        rivals = [b for b in range(len(found)) if b != a and span[b][0] < span[a][1] and span[a][0] < span[b][1]]
+        if all(size[b] < size[a] for b in rivals):
+            out += [(idx[i], int(unl[c])) for i, c in enumerate(f) if c >= 0]
+    return out
 
 
 def _assignment(frags: Fragments, frag_label, frag_conf, n_frames, n_markers):
@@ -958,12 +978,12 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     smp = _Samples(p, frags)
     last: dict = {}
 
-    def refit_and_assign(assign, frag_label, frag_conf):
+    def refit_and_assign(assign, frag_label, frag_conf, keep=None):
         # The model's prediction of the labels it is fit on is the first round's.
         lab = _gather(p, assign)
         model, pred = SubjectModel.fit_predict(lab, fallback=fb, max_frames=o.model_frames)
         return (model,) + _assign_fragments(p, frags, frag_label, frag_conf, model, n_markers, o, smp, last,
-                                            start=(assign, lab, pred))
+                                            start=(assign, lab, pred), keep=keep)
 
     before = set(np.unique(frag_label[frag_label >= 0]).tolist())
     model, frag_label, frag_conf = refit_and_assign(assign, frag_label, frag_conf)
@@ -971,10 +991,11 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
         # Markers first seen outside the calibration: refit on everything labeled, one more pass.
         model, frag_label, frag_conf = refit_and_assign(
             _assignment(frags, frag_label, frag_conf, n_frames, n_markers), frag_label, frag_conf)
-    if o.assign_segments and _assign_segments(p, frags, frag_label, frag_conf, template, o):
+    found = _assign_segments(p, frags, frag_label, frag_conf, template, o) if o.assign_segments else None
+    if found is not None and found.any():
         # Whole segments found again: the subject model follows them from there.
         model, frag_label, frag_conf = refit_and_assign(
-            _assignment(frags, frag_label, frag_conf, n_frames, n_markers), frag_label, frag_conf)
+            _assignment(frags, frag_label, frag_conf, n_frames, n_markers), frag_label, frag_conf, keep=found)
     assign = _assignment(frags, frag_label, frag_conf, n_frames, n_markers)
     conf = _sample_confidence(p, assign, frag_conf, frags, model, o, last)
     timings["labeling"] = time.perf_counter() - t

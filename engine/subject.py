@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._util import nanmean, nanmedian, quiet_nan
+from ._util import nanmean, nanmedian, nanquantile, quiet_nan
 
 from .rigid import apply_transform, fit_transform
 from .stats import DistanceStats
@@ -25,7 +25,8 @@ __all__ = ["SubjectModel"]
 
 
 def _prediction_errors(ks, sets, ev):
-    """Median prediction error of marker ks[i] from partner set sets[i], on frames ev.
+    """High (90th percentile) prediction error of marker ks[i] from partner set sets[i],
+    on frames ev.
 
     ks : (B,) int; sets : (B, j) int (all sets of one size); ev : (f, n, 3).
     Each set's reference is its first frame where the marker and its partners
@@ -33,6 +34,11 @@ def _prediction_errors(ks, sets, ev):
     frame where it is visible from a rigid fit of the partners (one batched
     fit for all rows).  inf where the marker is visible in fewer than 3
     frames or fewer than 3 predictions exist.
+
+    Not the median: in a trial where the subject stands still most of the time,
+    every marker predicts every other in most frames (vicon53_squat: the right
+    hip from the left knee), and only the frames where the subject moves tell
+    the partners of its own segment from the others.
     """
     ks = np.asarray(ks, dtype=int)
     sets = np.asarray(sets, dtype=int)                    # (B, j)
@@ -59,8 +65,8 @@ def _prediction_errors(ks, sets, ev):
     e = np.linalg.norm(pred - target, axis=-1)             # (B, f); NaN where not visible
     e = np.where(tv & np.isfinite(e), e, np.nan)
     cnt = np.isfinite(e).sum(1)
-    med = nanmedian(e, axis=1) if e.shape[1] else np.full(b, np.nan)
-    return np.where((tv.sum(1) >= 3) & has & (cnt >= 3) & np.isfinite(med), med, np.inf)
+    high = nanquantile(e, 0.9, axis=1) if e.shape[1] else np.full(b, np.nan)
+    return np.where((tv.sum(1) >= 3) & has & (cnt >= 3) & np.isfinite(high), high, np.inf)
 
 
 def _select_partners_all(cands, ev, n_partners):

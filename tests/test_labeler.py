@@ -223,9 +223,9 @@ def test_second_piece_of_a_calibrated_marker_is_labeled():
     was put on, during the trial is seen in part of the window; left out, the matching took it
     for absent and put its label on a neighbour). Two tracks that never overlap in time and keep
     the same distances to the same rigid partners are one marker: joined before the matching,
-    or labeled after it like the piece it labeled. The subject model could not say so: LKNE,
-    seen with its partners in the second half only, is predicted 49 mm off in the first (179
-    frames missed when the second piece was left to it)."""
+    or labeled after it like the piece it labeled. The subject model could not say so for LUPA
+    (and for LKNE, seen with its partners in the second half only, predicted 49 mm off in the
+    first, until partners were chosen on their high prediction error)."""
     from kdlabel.engine.labeler import LabelOptions
 
     ms = builtin_marker_set("pig")
@@ -238,11 +238,14 @@ def test_second_piece_of_a_calibrated_marker_is_labeled():
     assert sc.false == 0.0, f"{sc}; false {sc.per_marker_false}"
     assert sc.per_marker_missed.get("LKNE", 0) <= 5 and sc.per_marker_missed.get("LUPA", 0) <= 5, \
         f"{sc}; missed {sc.per_marker_missed}"
-    # Without those steps (LabelOptions.merge_pieces and late_tracks) the pieces stay unlabeled.
+    # Without those steps (LabelOptions.merge_pieces and late_tracks) LUPA's pieces stay
+    # unlabeled. LKNE's second piece is now found by the subject model: its partners are chosen on
+    # their high (90th percentile) prediction error, and the median picked partners that only
+    # looked rigid with it (179 frames missed).
     off = label_trial(x, builtin_template("pig"), rate_hz=tr.rate_hz,
                       options=LabelOptions(late_tracks=False, merge_pieces=False))
     missed = score(off.assignment, truth, x, ms).per_marker_missed
-    assert missed.get("LKNE", 0) >= 150 and missed.get("LUPA", 0) >= 50, missed
+    assert missed.get("LUPA", 0) >= 50, missed
 
 
 def test_elimination_gives_a_contested_track_to_the_segment_whose_template_places_it():

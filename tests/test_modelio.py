@@ -149,6 +149,7 @@ EXAMPLE_FILES = {
     "plb4.toml": ("vicon_PLB4_walk.c3d", 37),
     "aml62.toml": ("aml_kneeltoprone_labelled.c3d", 62),
     "auc23.toml": ("qtm_auc_dynamic.c3d", 23),
+    "vicon53.toml": ("vicon53_squat.c3d", 53),
 }
 
 
@@ -173,16 +174,18 @@ def test_example_marker_set_matches_the_labels_and_is_rigid(name):
 
     Largest within-segment distance std over the trial: < 15 mm for every
     segment (the labeler's clustering tolerance is 12 mm; the AML upper arms
-    with the acromion reach 14.9 mm, the hands 12.1 mm); < 7.5 mm for every
+    with the acromion reach 14.9 mm, the hands 12.1 mm, the vicon53 right
+    upper arm with its variable RUPA 14.6 mm); < 7.5 mm for every
     PLB4 segment on the walk. The per-segment values are in the TOML comments.
     """
     ms = load_marker_set(str(EXAMPLES / name))
     trial = read_c3d(shared_path(EXAMPLE_FILES[name][0]))
-    labeled = [n for n in trial.names if not n.startswith("*")]
+    names = [n.rsplit(":", 1)[-1] for n in trial.names]      # vicon53: "SehoonVSK35:LFHD"
+    labeled = [n for n in names if not n.startswith("*")]
     assert sorted(labeled) == sorted(ms.markers)
     worst = {}
     for seg in ms.segments:
-        idx = [trial.names.index(m) for m in seg.markers]
+        idx = [names.index(m) for m in seg.markers]
         worst[seg.name] = _max_distance_std_mm(trial.points_mm[:, idx])
     too_loose = {k: round(v, 2) for k, v in worst.items() if not v < 15.0}
     assert not too_loose

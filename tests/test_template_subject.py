@@ -390,7 +390,8 @@ def test_subject_model_predict_ignores_own_position_and_subsets(static_model):
 def test_subject_model_spares_stand_in_for_a_hidden_partner(rom_model):
     tr, p, model = rom_model
     plain = SubjectModel.fit(p, n_spares=0)
-    for name in ("CLAV", "LKNE", "RHEE"):
+    # (RANK, not RHEE: chosen on their high prediction error, the heel's four partners leave no spare)
+    for name in ("CLAV", "LKNE", "RANK"):
         k = CMU.index(name)
         prim = model.primary_partners(k)
         np.testing.assert_array_equal(prim, plain.partners[k])

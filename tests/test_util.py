@@ -6,7 +6,7 @@ import warnings
 
 import numpy as np
 
-from kdlabel.engine._util import nan_mean_std, nanmean, nanmedian, nansum, take_points
+from kdlabel.engine._util import nan_mean_std, nanmean, nanmedian, nanquantile, nansum, take_points
 
 
 def test_nanmedian_equals_numpy_on_random_shapes_gaps_and_infinities():
@@ -28,6 +28,26 @@ def test_nanmedian_equals_numpy_on_random_shapes_gaps_and_infinities():
             np.testing.assert_array_equal(got, want, err_msg=f"shape {shape}, axis {axis}")
             checked += 1
     assert checked > 500
+
+
+def test_nanquantile_equals_numpy_bit_for_bit():
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(300):
+        shape = tuple(int(v) for v in rng.integers(1, 9, size=rng.integers(1, 4)))
+        x = rng.normal(size=shape) * 50
+        x[rng.random(shape) < rng.random()] = np.nan
+        for axis in range(x.ndim):
+            for q in (0.0, 0.1, 0.5, 0.9, 1.0):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    want = np.nanquantile(x, q, axis=axis)
+                got = nanquantile(x, q, axis=axis)
+                assert got.shape == want.shape, (shape, axis)
+                np.testing.assert_array_equal(got, want, err_msg=f"shape {shape}, axis {axis}, q {q}")
+                checked += 1
+    assert checked > 1000
+    assert nanquantile(np.zeros((3, 0)), 0.9, axis=1).shape == (3,)
 
 
 def test_nan_mean_std_equals_numpy_with_gaps_and_empty_slices():
