@@ -34,6 +34,7 @@ SHARED_C3D_DIR = Path(os.environ.get("KDLABEL_SHARED_DATA", REPO_ROOT.parent / "
 PLB4_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "plb4.toml"
 AUC23_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "auc23.toml"
 VICON53_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "vicon53.toml"
+ATHLETE68_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "athlete68.toml"
 
 
 @dataclass(frozen=True)
@@ -41,8 +42,8 @@ class TrialSpec:
     """One benchmark trial: the shared file and the model that labels it."""
 
     name: str
-    model: str  # key of the models dict: "cmu", "pig", "plb4", "auc23" or "vicon53"
-    group: str  # "CMU", "PiG", "PLB4", "AUC" or "V53" (table grouping)
+    model: str  # key of the models dict: "cmu", "pig", "plb4", "auc23", "vicon53" or "athlete68"
+    group: str  # "CMU", "PiG", "PLB4", "AUC", "V53" or "ATH" (table grouping)
 
     @property
     def file(self) -> str:
@@ -61,6 +62,7 @@ TRIALS: tuple[TrialSpec, ...] = (
     TrialSpec("vicon_PLB4_walk", "plb4", "PLB4"),
     TrialSpec("qtm_auc_dynamic", "auc23", "AUC"),
     TrialSpec("vicon53_squat", "vicon53", "V53"),
+    TrialSpec("vicon_athlete_and_bar", "athlete68", "ATH"),
 )
 TRIALS_BY_NAME = {t.name: t for t in TRIALS}
 
@@ -120,7 +122,9 @@ def prepare_models(workdir: str | os.PathLike, needed: set[str], *, builtin: boo
     * ``auc23``: built from ``qtm_auc_static`` with ``examples/markersets/auc23.toml``
       (likewise);
     * ``vicon53``: built from ``vicon53_squat`` itself (the only trial of its subject) with
-      ``examples/markersets/vicon53.toml`` (likewise).
+      ``examples/markersets/vicon53.toml`` (likewise);
+    * ``athlete68``: built from ``vicon_athlete_and_bar`` itself with
+      ``examples/markersets/athlete68.toml`` (likewise).
 
     Built-in templates are generated on first use (seconds); they are loaded
     once here so that the timed runs find them cached.
@@ -158,6 +162,11 @@ def prepare_models(workdir: str | os.PathLike, needed: set[str], *, builtin: boo
             build_model(shared_file("vicon53_squat.c3d"), marker_set_spec=str(VICON53_MARKER_SET),
                         out_path=out)
             models[key] = {"spec": out, "how": "vicon53.toml built from vicon53_squat (its own subject)"}
+        elif key == "athlete68":
+            out = os.path.join(workdir, "model_athlete68.json")
+            build_model(shared_file("vicon_athlete_and_bar.c3d"), marker_set_spec=str(ATHLETE68_MARKER_SET),
+                        out_path=out)
+            models[key] = {"spec": out, "how": "athlete68.toml built from vicon_athlete_and_bar (itself)"}
         else:
             raise ValueError(f"unknown model key {key!r}")
     return models

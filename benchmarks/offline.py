@@ -31,7 +31,7 @@ Targets (printed PASS/FAIL, never asserted):
 
 Usage::
 
-    python benchmarks/offline.py                   # 9 trials x 2 variants, median of 3
+    python benchmarks/offline.py                   # 11 trials x 2 variants, median of 3
     python benchmarks/offline.py --quick           # 1 repeat, cmu_02_05 + vicon_PLB4_walk
     python benchmarks/offline.py --trials cmu_02_05 --repeat 5 --json out.json
     python benchmarks/offline.py --trials cmu_02_05 --frames 1500   # the target's trial size

@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The paper's Table 1 on the shared real trials: labeled frames, ours vs the similarity k-d tree.
 
-For every trial (the CMU trials, the PiG trials, PLB4 walk, the Qualisys AUC walk) the labeler is
+For every trial (the CMU trials, the PiG trials, PLB4 walk, the Qualisys AUC walk, the Vicon
+squat and the athlete with a barbell) the labeler is
 given an unlabeled copy of the recorded trial, written to a temporary C3D:
 labels replaced by ``*0 .. *n``, point columns shuffled, declared model
 outputs (angles, forces ...) left out (``_common.write_unlabeled_copy``);
@@ -28,8 +29,9 @@ Models are those of ``offline.py``: the cmu41 model built from cmu_02_05
 (so cmu_02_05 is labeled with a model of its own subject), the built-in
 ``pig``, and the PLB4 model built from vicon_PLB4_static with
 ``examples/markersets/plb4.toml``, and the AUC model built from qtm_auc_static
-with ``examples/markersets/auc23.toml``; ``--builtin`` uses the built-in ``cmu41``
-for the CMU trials (PLB4 and AUC have no built-in model: still the built ones).
+with ``examples/markersets/auc23.toml``, and the vicon53 and athlete68 models built
+from their trials themselves; ``--builtin`` uses the built-in ``cmu41`` for the CMU
+trials (the others have no built-in model: still the built ones).
 
 Usage::
 

@@ -233,11 +233,12 @@ def test_example_files_parse(path):
 
 
 def test_example_files_exist():
-    assert {p.name for p in EXAMPLES.glob("*.toml")} >= {"aml62.toml", "plb4.toml", "auc23.toml", "vicon53.toml"}
+    assert {p.name for p in EXAMPLES.glob("*.toml")} >= {"aml62.toml", "plb4.toml", "auc23.toml", "vicon53.toml", "athlete68.toml"}
     assert marker_set_from_toml((EXAMPLES / "aml62.toml").read_text()).n_markers == 62
     assert marker_set_from_toml((EXAMPLES / "plb4.toml").read_text()).n_markers == 37
     assert marker_set_from_toml((EXAMPLES / "auc23.toml").read_text()).n_markers == 23
     assert marker_set_from_toml((EXAMPLES / "vicon53.toml").read_text()).n_markers == 53
+    assert marker_set_from_toml((EXAMPLES / "athlete68.toml").read_text()).n_markers == 68
 
 
 # --------------------------------------------------------------------------

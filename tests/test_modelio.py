@@ -150,7 +150,10 @@ EXAMPLE_FILES = {
     "aml62.toml": ("aml_kneeltoprone_labelled.c3d", 62),
     "auc23.toml": ("qtm_auc_dynamic.c3d", 23),
     "vicon53.toml": ("vicon53_squat.c3d", 53),
+    "athlete68.toml": ("vicon_athlete_and_bar.c3d", 68),
 }
+#: Labeled points of the example files that are no marker of the set.
+NOT_MARKERS = {"athlete68.toml": {"BL", "BR"}}            # the barbell's ends
 
 
 def _max_distance_std_mm(points_mm: np.ndarray) -> float:
@@ -181,7 +184,7 @@ def test_example_marker_set_matches_the_labels_and_is_rigid(name):
     ms = load_marker_set(str(EXAMPLES / name))
     trial = read_c3d(shared_path(EXAMPLE_FILES[name][0]))
     names = [n.rsplit(":", 1)[-1] for n in trial.names]      # vicon53: "SehoonVSK35:LFHD"
-    labeled = [n for n in names if not n.startswith("*")]
+    labeled = [n for n in names if not n.startswith("*") and n not in NOT_MARKERS.get(name, set())]
     assert sorted(labeled) == sorted(ms.markers)
     worst = {}
     for seg in ms.segments:
