@@ -594,7 +594,8 @@ def _screen_equal_distances(q, seen, items, strict_mm):
 
 @quiet_nan
 def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_count: int = 20,
-                    max_samples: int = 150, body_radius_mm: float = 1500.0) -> np.ndarray:
+                    max_samples: int = 150, body_radius_mm: float = 1500.0,
+                    exact_pairs: bool = True) -> np.ndarray:
     """Flag tracks that are not measured markers.
 
     Files exported from modelling software mix other things in with the
@@ -627,6 +628,12 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     max_samples : int
         Frames used (evenly spaced over the frames with data).
     body_radius_mm : float
+    exact_pairs : bool, default=True
+        Apply the rules that rest on a pair's exactness alone (the group rule and the
+        lone exact pairs). False keeps the points far from the body and the axis ends:
+        for a subject who stands still, whose markers keep their distances as exactly
+        as computed points do over short fragments (see
+        :func:`kdlabel.engine.labeler.label_trial`).
 
     Returns
     -------
@@ -671,15 +678,16 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     apart = np.where(np.isnan(mean), False, mean > 5.0)
     # Groups of at least five: rigid marker clusters (plates of three or four markers) can come
     # close to exact over short fragments; computed bone surfaces come by the dozen.
-    for j in np.flatnonzero(exact.sum(1) >= 4):
-        nb = np.flatnonzero(exact[j] & apart[j])
-        if nb.size >= 4 and (exact[np.ix_(nb, nb)] & apart[np.ix_(nb, nb)]).sum() >= 6:
-            flagged[j] = True
-    # A point exact with three points of such a group, themselves exact with each other, is
-    # one more of them, though it misses the fourth (a foot model's toe point at 0.044 mm
-    # from one of its five, 0.03 from the others): a measured marker is never that rigid
-    # with points computed from other markers.
-    _join_flagged(exact, apart, flagged)
+    if exact_pairs:
+        for j in np.flatnonzero(exact.sum(1) >= 4):
+            nb = np.flatnonzero(exact[j] & apart[j])
+            if nb.size >= 4 and (exact[np.ix_(nb, nb)] & apart[np.ix_(nb, nb)]).sum() >= 6:
+                flagged[j] = True
+        # A point exact with three points of such a group, themselves exact with each other,
+        # is one more of them, though it misses the fourth (a foot model's toe point at 0.044
+        # mm from one of its five, 0.03 from the others): a measured marker is never that
+        # rigid with points computed from other markers.
+        _join_flagged(exact, apart, flagged)
     # Segment axes: three or more points at *identical* distances from a common point at every
     # frame are the ends of a computed frame's axes (a segment's anterior, lateral and proximal
     # axis points around its origin). Two alone may be markers with the common point computed
@@ -744,6 +752,8 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # of different spans, and a knee marker over a stance phase can be nearer the body's
     # centre than its joint centre over a swing.
     # (Flags only get set in the loop: the pairs it can look at are among those unflagged now.)
+    if not exact_pairs:
+        return flagged
     pairs = strict & apart & ~flagged[None] & ~flagged[:, None]
     pairs = np.triu(pairs, 1)
     rows_j = np.flatnonzero(pairs.any(axis=1))

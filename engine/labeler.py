@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._util import quiet_nan, take_points
+from ._util import missing_points, quiet_nan, take_points
 
 from .fragments import (Fragments, computed_tracks, find_fragments, remove_duplicates, stitch_fragments,
                         tracks_points)
@@ -219,7 +219,7 @@ class LabelResult:
 
 
 def computed_columns(points_mm: np.ndarray, options: LabelOptions | None = None, *,
-                     far_from_body: bool = True) -> np.ndarray:
+                     far_from_body: bool = True, exact_pairs: bool = True) -> np.ndarray:
     """The columns the labeler takes for model outputs, not markers (:func:`computed_tracks`
     with the labeler's settings).
 
@@ -232,6 +232,9 @@ def computed_columns(points_mm: np.ndarray, options: LabelOptions | None = None,
     far_from_body : bool, default=True
         Also flag points far from the body (non-positions stored as points); False keeps
         only the exactness rules (a measured point far away is still a measured point).
+    exact_pairs : bool, default=True
+        Also apply the rules that rest on a pair's exactness alone (see
+        :func:`computed_tracks`).
 
     Returns
     -------
@@ -240,7 +243,7 @@ def computed_columns(points_mm: np.ndarray, options: LabelOptions | None = None,
     o = options or LabelOptions()
     if not o.computed_std_mm:
         return np.zeros(np.shape(points_mm)[1], dtype=bool)
-    return computed_tracks(points_mm, std_mm=o.computed_std_mm, max_samples=300, min_count=25,
+    return computed_tracks(points_mm, std_mm=o.computed_std_mm, max_samples=300, min_count=25, exact_pairs=exact_pairs,
                            **({} if far_from_body else {"body_radius_mm": np.inf}))
 
 
@@ -947,6 +950,16 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     # Model outputs take no part in calibration and never take a label. Detected on the
     # input columns, before stitching could blend a computed point into a marker's track.
     computed = computed_columns(p, o)
+    if computed.any():
+        # Computed points come beside a trial's markers, not instead of them: flags that leave
+        # fewer points than four fifths of the template's markers in most frames, where the
+        # trial has them, took markers for computed points (a subject standing still, cut into
+        # short fragments, keeps its markers' distances as exactly as a model keeps its
+        # points'). Only the points far from the body and the axis ends are left out then.
+        seen = ~missing_points(p)
+        need = 0.8 * int(template.present.sum())
+        if np.median((seen & ~computed[None]).sum(1)) < need <= np.median(seen.sum(1)):
+            computed = computed_columns(p, o, exact_pairs=False)
     if computed.any():
         p[:, computed] = np.nan                      # p is the labeler's own copy
     max_jump = 250.0 * 120.0 / rate_hz

@@ -461,18 +461,17 @@ def test_custom_marker_set_vicon53_squat(fragmented):
         assert (got & (res.assignment[:50, k] >= 0))[seen].mean() >= 0.9, name
 
 
-@pytest.mark.parametrize("fragmented", [
-    False,
-    pytest.param(True, marks=_xfail(
-        "measured 10.1 % correct, 36.1 % false: the athlete stands still (positions spread 0.4-8 mm "
-        "over the trial), and over 0.5-3 s fragments its markers keep their distances to 0.02-0.1 "
-        "mm, as exactly as the computed points of Nexus exports: 85 of the 201 fragments are "
-        "taken for model outputs")),
-], ids=["recorded", "fragmented"])
+@pytest.mark.parametrize("fragmented", [False, True], ids=["recorded", "fragmented"])
 def test_custom_marker_set_athlete68_with_a_barbell(fragmented):
     """68-marker athlete set (examples/markersets/athlete68.toml): template from
     vicon_athlete_and_bar itself, labeling it with its labels hidden. The bar's two ends are
-    in the file too, no marker of the set: they stay unlabeled (any label on them is false)."""
+    in the file too, no marker of the set: they stay unlabeled (any label on them is false).
+
+    The athlete stands still (positions spread 0.4-8 mm over the trial): over 0.5-3 s
+    fragments its markers keep their distances to 0.02-0.1 mm, as exactly as the computed
+    points of Nexus exports, and 85 of the 201 fragments were taken for model outputs (10.1 %
+    correct, 36.1 % false). Flags that leave fewer points than four fifths of the template's
+    markers in most frames are now made again without the exact-pair rules."""
     tmpl = _custom_model("athlete68.toml", "vicon_athlete_and_bar.c3d")
     ms = tmpl.marker_set
     trial = read_c3d(shared_path("vicon_athlete_and_bar.c3d"))
@@ -482,9 +481,10 @@ def test_custom_marker_set_athlete68_with_a_barbell(fragmented):
                                fragmented=fragmented)
     res = label_trial(x, tmpl, rate_hz=trial.rate_hz)
     sc = score(res.assignment, truth, x, ms)
-    msg = f"{sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
+    msg = f"{sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}; {res.info}"
     assert sc.correct >= CORRECT_MIN, msg
     assert sc.false <= FALSE_MAX, msg
+    assert res.info["n_computed_tracks"] <= 4, msg
 
 
 def test_custom_marker_set_aml62_self(monkeypatch):

@@ -272,6 +272,16 @@ def test_computed_tracks_flags_rigid_group_and_far_points(computed_scene):
     assert not flagged[knee]
 
 
+def test_computed_tracks_without_exact_pair_rules_keeps_groups_and_pairs(computed_scene):
+    """exact_pairs=False (label_trial's second look when the first flags most of a trial's
+    markers): the axis rule still finds the group's origin and its three orthonormal axis ends
+    (its first four points) and the far test the angle column; the group's other two points and
+    the knee's offset point stay."""
+    pts, knee = computed_scene
+    np.testing.assert_array_equal(np.flatnonzero(computed_tracks(pts, exact_pairs=False)),
+                                  GROUP[:4] + [ANGLES])
+
+
 def test_computed_tracks_real_markers_not_flagged(computed_scene):
     pts, _ = computed_scene
     assert not computed_tracks(pts[:, :41]).any()
