@@ -174,7 +174,10 @@ _CONTACT_POINTS = _LEFT_CONTACT_POINTS + tuple(
 # left-side ("L...") and midline/asymmetric markers are written; every
 # "L"-prefixed entry is mirrored into its "R" counterpart.
 _HEAD = {
-    "LFHD": ("head", (80.0, 72.0, 62.0), 5.0),
+    # Plug-in Gait's front head markers sit nearer the forehead's middle than the temples: 83-91
+    # mm apart on the shared PiG subjects (pig_BELT_C, 1.55 m; pycgm_test), 144 mm here before
+    # (100 mm at this 1.9 m reference, so the built-in pig head matched neither).
+    "LFHD": ("head", (85.0, 50.0, 62.0), 5.0),
     "LBHD": ("head", (-92.0, 66.0, 42.0), 8.0),
 }
 _THORAX = {

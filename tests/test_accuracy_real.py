@@ -51,9 +51,11 @@ _PYCGM_STATIC = _xfail("measured 97.4 % correct, 1.8 % false, all of it LHEE: on
                        "that keeps the static's heel distances and moves with the foot to 2-5 mm, where the "
                        "file's own LHEE wanders 19 mm in the foot's frame and 65-112 mm from LANK (98 in the "
                        "static); see test_pycgm_heel_truth_is_not_on_the_foot")
-_PYCGM_BUILTIN = _xfail("measured 64.1 % correct, 33.0 % false: pelvis, thorax and arms right; the head takes "
-                        "extra head markers, and both legs are matched shifted by one marker (KNE on TIB, TIB "
-                        "on ANK, ANK on a foot-model marker) among 42 extra markers")
+_PYCGM_BUILTIN = _xfail("measured 69.2 % correct, 27.9 % false (64.1 / 33.0 before the built-in PiG head's "
+                        "front markers were moved 100 mm apart from 144): pelvis, thorax, arms and three head "
+                        "markers right; RBHD on an extra head marker (this subject's back head markers are 86 "
+                        "mm apart, the built-in's 132), and both legs matched shifted by one marker among 42 "
+                        "extra markers")
 
 
 CASES = [
@@ -275,15 +277,16 @@ def test_pycgm_plug_in_gait_markers_alone_with_the_builtin_template():
     wider than the built-in pelvis's, its limbs 0.92-1.1 times as long, and the pelvis gave the
     whole body its scale: 23.1 % correct, 61.5 % false (every limb shifted by a marker or two).
     With the best root hypothesis also solved at the point cloud's scale (kept when clearly
-    better: MatchOptions.scale_alternatives), 89.7 % / 2.6 %: what is left is RTIB, 117 mm
-    below RKNE where the built-in template has it 270 mm below (PiG's lower third of the
-    shank), on RANK, RANK unlabeled, and RFHD and RBHD unlabeled (this subject's head markers
-    are 91 mm apart across, the built-in head's 144)."""
+    better: MatchOptions.scale_alternatives), 89.7 % / 2.6 %, and with the built-in PiG head's
+    front markers 100 mm apart (144 before; this subject's are 91 mm apart across) 92.3 % /
+    2.6 %: what is left is RTIB, 117 mm below RKNE where the built-in template has it 270 mm
+    below (PiG's lower third of the shank), on RANK, RANK unlabeled, and RBHD unlabeled (this
+    subject's back head markers are 86 mm apart, the built-in's 132)."""
     sc, res = run_case("pig", "builtin", "pycgm_test_movement.c3d", markers_only=True)
     msg = f"{sc}; scale {res.info['scale']:.3f}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
-    assert sc.correct >= 0.89, msg
+    assert sc.correct >= 0.92, msg
     assert sc.false <= 0.03, msg
-    assert set(sc.per_marker_false) <= {"RTIB", "RANK", "RFHD", "RBHD"}, msg
+    assert set(sc.per_marker_false) <= {"RTIB", "RANK", "RBHD"}, msg
 
 
 def test_elimination_needs_a_track_as_steady_as_the_segment():

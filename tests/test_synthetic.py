@@ -329,7 +329,10 @@ def test_generic_segment_geometry_matches_practice(ms, front, back):
         assert p[s + "HEE"][0] < p[s + "ANK"][0] - 40.0           # heel at the back
         assert 150.0 <= p[s + "TOE"][0] - p[s + "ANK"][0] <= 200.0
         assert 0.0 <= p[s + "TOE"][2] <= 50.0
-    assert 130.0 <= _dist(p["LFHD"], p["RFHD"]) <= 180.0
+    # A CMU headband puts the front head markers on the temples; Plug-in Gait's sit nearer the
+    # forehead's middle (83-91 mm apart on pig_BELT_C and pycgm_test, 1.55-1.75 m subjects).
+    front_hd = (130.0, 180.0) if ms == "cmu41" else (80.0, 120.0)
+    assert front_hd[0] <= _dist(p["LFHD"], p["RFHD"]) <= front_hd[1]
     assert 120.0 <= _dist(p["LFHD"], p["LBHD"]) <= 200.0
     assert 300.0 <= _dist(p["LSHO"], p["RSHO"]) <= 420.0
     assert 130.0 <= _dist(p["C7"], p["CLAV"]) <= 200.0
