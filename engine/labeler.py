@@ -243,8 +243,8 @@ def computed_columns(points_mm: np.ndarray, options: LabelOptions | None = None,
     o = options or LabelOptions()
     if not o.computed_std_mm:
         return np.zeros(np.shape(points_mm)[1], dtype=bool)
-    return computed_tracks(points_mm, std_mm=o.computed_std_mm, max_samples=300, min_count=25, exact_pairs=exact_pairs,
-                           **({} if far_from_body else {"body_radius_mm": np.inf}))
+    return computed_tracks(points_mm, std_mm=o.computed_std_mm, max_samples=300, min_count=25,
+                           exact_pairs=exact_pairs, **({} if far_from_body else {"body_radius_mm": np.inf}))
 
 
 def _validate_points(points_mm, rate_hz):
@@ -735,7 +735,10 @@ def _assign_segments(points, frags: Fragments, frag_label, frag_conf, template: 
     them, and each of them to the labeled markers of the neighbouring
     segments that stay rigid with it, within a few learned stds. A segment is
     labeled when one assignment of at least three of its markers fits and no
-    other fits as many.
+    other over overlapping frames fits as many (so a segment may come back
+    more than once); two of its markers come back beside labeled ones (a
+    sternum and clavicle, C7 and T10 seen) when most of those keep their
+    distances to them.
     """
     o = options
     ms = template.marker_set
@@ -829,7 +832,7 @@ def _fit_segment(points, frags, unl, pd, ps, idx, assign, lab, mean, sd, rigid, 
             fit[i, c] = n_ok[0] >= 1 and n_ok[0] >= n_bad[0]
             mate[i, c] = n_ok[1] > n_bad[1]
     use = fit | mate
-    best, found = [], []
+    found = []
 
     def ok_pair(i, c, i2, c2):
         m, m2 = idx[i], idx[i2]
@@ -1004,8 +1007,9 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
         # Markers first seen outside the calibration: refit on everything labeled, one more pass.
         model, frag_label, frag_conf = refit_and_assign(
             _assignment(frags, frag_label, frag_conf, n_frames, n_markers), frag_label, frag_conf)
-    found = _assign_segments(p, frags, frag_label, frag_conf, template, o) if o.assign_segments else None
-    if found is not None and found.any():
+    found = (_assign_segments(p, frags, frag_label, frag_conf, template, o) if o.assign_segments
+             else np.zeros(frags.n, dtype=bool))
+    if found.any():
         # Whole segments found again: the subject model follows them from there.
         model, frag_label, frag_conf = refit_and_assign(
             _assignment(frags, frag_label, frag_conf, n_frames, n_markers), frag_label, frag_conf, keep=found)
