@@ -32,9 +32,14 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 #: Shared real data: ``<repo>/../shared/data/c3d`` unless ``KDLABEL_SHARED_DATA`` says otherwise.
 SHARED_C3D_DIR = Path(os.environ.get("KDLABEL_SHARED_DATA", REPO_ROOT.parent / "shared" / "data" / "c3d"))
 PLB4_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "plb4.toml"
-AUC23_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "auc23.toml"
-VICON53_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "vicon53.toml"
-ATHLETE68_MARKER_SET = REPO_ROOT / "examples" / "markersets" / "athlete68.toml"
+#: Models built from an example marker set: key -> (TOML file, shared trial it is built from,
+#: note for the report).
+CUSTOM_MODELS = {
+    "plb4": (PLB4_MARKER_SET, "vicon_PLB4_static", ""),
+    "auc23": (REPO_ROOT / "examples" / "markersets" / "auc23.toml", "qtm_auc_static", ""),
+    "vicon53": (REPO_ROOT / "examples" / "markersets" / "vicon53.toml", "vicon53_squat", " (its own subject)"),
+    "athlete68": (REPO_ROOT / "examples" / "markersets" / "athlete68.toml", "vicon_athlete_and_bar", " (itself)"),
+}
 
 
 @dataclass(frozen=True)
@@ -147,26 +152,11 @@ def prepare_models(workdir: str | os.PathLike, needed: set[str], *, builtin: boo
             out = os.path.join(workdir, "model_cmu41_cmu_02_05.json")
             build_model(shared_file("cmu_02_05.c3d"), marker_set_spec="cmu41", out_path=out)
             models[key] = {"spec": out, "how": "cmu41 built from cmu_02_05"}
-        elif key == "plb4":
-            out = os.path.join(workdir, "model_plb4_static.json")
-            build_model(shared_file("vicon_PLB4_static.c3d"), marker_set_spec=str(PLB4_MARKER_SET),
-                        out_path=out)
-            models[key] = {"spec": out, "how": "plb4.toml built from vicon_PLB4_static"}
-        elif key == "auc23":
-            out = os.path.join(workdir, "model_auc23_static.json")
-            build_model(shared_file("qtm_auc_static.c3d"), marker_set_spec=str(AUC23_MARKER_SET),
-                        out_path=out)
-            models[key] = {"spec": out, "how": "auc23.toml built from qtm_auc_static"}
-        elif key == "vicon53":
-            out = os.path.join(workdir, "model_vicon53_squat.json")
-            build_model(shared_file("vicon53_squat.c3d"), marker_set_spec=str(VICON53_MARKER_SET),
-                        out_path=out)
-            models[key] = {"spec": out, "how": "vicon53.toml built from vicon53_squat (its own subject)"}
-        elif key == "athlete68":
-            out = os.path.join(workdir, "model_athlete68.json")
-            build_model(shared_file("vicon_athlete_and_bar.c3d"), marker_set_spec=str(ATHLETE68_MARKER_SET),
-                        out_path=out)
-            models[key] = {"spec": out, "how": "athlete68.toml built from vicon_athlete_and_bar (itself)"}
+        elif key in CUSTOM_MODELS:
+            toml_path, source, note = CUSTOM_MODELS[key]
+            out = os.path.join(workdir, f"model_{key}.json")
+            build_model(shared_file(f"{source}.c3d"), marker_set_spec=str(toml_path), out_path=out)
+            models[key] = {"spec": out, "how": f"{toml_path.name} built from {source}{note}"}
         else:
             raise ValueError(f"unknown model key {key!r}")
     return models

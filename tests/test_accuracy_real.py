@@ -387,6 +387,19 @@ def _custom_model(toml_name, static_name):
                            out_path=os.path.join(tmp, "model.json")).template
 
 
+def run_custom_case(toml_name, template_source, trial_name, *, fragmented=True, seed=0):
+    """Label a shared trial (labels hidden) with a model built from an example marker set.
+    Returns (score, result, column markers of the file, hidden input, its truth, marker set)."""
+    tmpl = _custom_model(toml_name, template_source)
+    ms = tmpl.marker_set
+    trial = read_c3d(shared_path(trial_name))
+    col_marker = truth_markers(trial.names, ms)
+    x, truth = unlabeled_input(trial.points_mm, col_marker, rate_hz=trial.rate_hz, seed=seed,
+                               fragmented=fragmented)
+    res = label_trial(x, tmpl, rate_hz=trial.rate_hz)
+    return score(res.assignment, truth, x, ms), res, col_marker, x, truth, ms
+
+
 def test_custom_marker_set_plb4_walk():
     """PLB4 lower-body cluster set: template from the static trial, labeling the walk (real gaps,
     17 unlabeled tracks). The file's own unlabeled tracks (*37..*53) are fragments of real
@@ -419,15 +432,9 @@ def test_custom_marker_set_auc23_qualisys(template_source, trial_name, fragmente
     labeling the 1.7 s walk, and the other way round. The static carries six medial knee,
     ankle and toe markers the set does not name: they stay unlabeled (any label on them is
     false)."""
-    tmpl = _custom_model("auc23.toml", template_source)
-    ms = tmpl.marker_set
-    trial = read_c3d(shared_path(trial_name))
-    col_marker = truth_markers(trial.names, ms)
+    sc, res, col_marker, _, _, _ = run_custom_case("auc23.toml", template_source, trial_name,
+                                                   fragmented=fragmented)
     assert (col_marker < 0).sum() == (6 if trial_name == "qtm_auc_static.c3d" else 0)
-    x, truth = unlabeled_input(trial.points_mm, col_marker, rate_hz=trial.rate_hz, seed=0,
-                               fragmented=fragmented)
-    res = label_trial(x, tmpl, rate_hz=trial.rate_hz)
-    sc = score(res.assignment, truth, x, ms)
     msg = f"{trial_name} with template {template_source}: {sc}; false {sc.per_marker_false}"
     assert sc.correct >= CORRECT_MIN, msg
     assert sc.false <= FALSE_MAX, msg
@@ -447,13 +454,8 @@ def test_custom_marker_set_vicon53_squat(fragmented):
     target on two: RFSH is never labeled in its first and last second (18-20 mm from where its
     partners place it, against a 12.7 mm gate; the shoulder girdle moves), and the left
     shoulder's markers, whose partners it is, follow it on some fragmentations. No false label."""
-    tmpl = _custom_model("vicon53.toml", "vicon53_squat.c3d")
-    ms = tmpl.marker_set
-    trial = read_c3d(shared_path("vicon53_squat.c3d"))
-    x, truth = unlabeled_input(trial.points_mm, truth_markers(trial.names, ms), rate_hz=trial.rate_hz,
-                               seed=0, fragmented=fragmented)
-    res = label_trial(x, tmpl, rate_hz=trial.rate_hz)
-    sc = score(res.assignment, truth, x, ms)
+    sc, res, _, x, truth, ms = run_custom_case("vicon53.toml", "vicon53_squat.c3d", "vicon53_squat.c3d",
+                                               fragmented=fragmented)
     msg = f"{sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}"
     assert sc.correct >= (0.99 if fragmented else CORRECT_MIN), msg
     assert sc.false <= FALSE_MAX, msg
@@ -475,15 +477,10 @@ def test_custom_marker_set_athlete68_with_a_barbell(fragmented):
     points of Nexus exports, and 85 of the 201 fragments were taken for model outputs (10.1 %
     correct, 36.1 % false). Flags that leave fewer points than four fifths of the template's
     markers in most frames are now made again without the exact-pair rules."""
-    tmpl = _custom_model("athlete68.toml", "vicon_athlete_and_bar.c3d")
-    ms = tmpl.marker_set
-    trial = read_c3d(shared_path("vicon_athlete_and_bar.c3d"))
-    col_marker = truth_markers(trial.names, ms)
-    assert sorted(n for n, c in zip(trial.names, col_marker) if c < 0) == ["BL", "BR"]
-    x, truth = unlabeled_input(trial.points_mm, col_marker, rate_hz=trial.rate_hz, seed=0,
-                               fragmented=fragmented)
-    res = label_trial(x, tmpl, rate_hz=trial.rate_hz)
-    sc = score(res.assignment, truth, x, ms)
+    name = "vicon_athlete_and_bar.c3d"
+    sc, res, col_marker, _, _, _ = run_custom_case("athlete68.toml", name, name, fragmented=fragmented)
+    names = read_c3d(shared_path(name)).names
+    assert sorted(n for n, c in zip(names, col_marker) if c < 0) == ["BL", "BR"]
     msg = f"{sc}; false {sc.per_marker_false}; missed {sc.per_marker_missed}; {res.info}"
     assert sc.correct >= CORRECT_MIN, msg
     assert sc.false <= FALSE_MAX, msg
