@@ -955,13 +955,17 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     computed = computed_columns(p, o)
     if computed.any():
         # Computed points come beside a trial's markers, not instead of them: flags that leave
-        # fewer points than four fifths of the template's markers in most frames, where the
-        # trial has them, took markers for computed points (a subject standing still, cut into
-        # short fragments, keeps its markers' distances as exactly as a model keeps its
-        # points'). Only the points far from the body and the axis ends are left out then.
+        # under three fifths of the template's markers in most frames of a trial that has about
+        # as many points as the template has markers (no room for computed points beside
+        # them) took markers for computed points (a subject standing still, cut into short
+        # fragments, keeps its markers' distances as exactly as a model keeps its points').
+        # Only the points far from the body and the axis ends are left out then. (A trial
+        # with many computed points and a quarter of its markers absent is left alone: taken
+        # back, its computed points took the absent markers' labels.)
         seen = ~missing_points(p)
-        need = 0.8 * int(template.present.sum())
-        if np.median((seen & ~computed[None]).sum(1)) < need <= np.median(seen.sum(1)):
+        n_t = int(template.present.sum())
+        left, total = np.median((seen & ~computed[None]).sum(1)), np.median(seen.sum(1))
+        if left < 0.6 * n_t and 0.8 * n_t <= total <= 1.25 * n_t:
             computed = computed_columns(p, o, exact_pairs=False)
     if computed.any():
         p[:, computed] = np.nan                      # p is the labeler's own copy

@@ -487,6 +487,19 @@ def test_custom_marker_set_athlete68_with_a_barbell(fragmented):
     assert res.info["n_computed_tracks"] <= 4, msg
 
 
+def test_many_computed_points_and_absent_markers_keep_their_flags():
+    """The athlete's second look (see test_custom_marker_set_athlete68_with_a_barbell) must not
+    run on a Nexus export that lacks markers: pig_BELT_C_motion with 8 more of its markers
+    removed (27 of the 39 left) keeps the same computed points set aside as the whole trial
+    (68 columns as recorded, 134 fragments). With a looser trigger they were taken back and took
+    absent markers' labels (fragmented: 64.4 % -> 53.8 % correct, 35.6 -> 48.8 % false)."""
+    absent = ("LELB", "LWRA", "RSHO", "RUPA", "LTHI", "RTHI", "LTIB", "RTIB")
+    for fragmented in (False, True):
+        _, full = run_case("pig", "builtin", "pig_BELT_C_motion.c3d", fragmented=fragmented)
+        _, res = run_case("pig", "builtin", "pig_BELT_C_motion.c3d", absent=absent, fragmented=fragmented)
+        assert res.info["n_computed_tracks"] == full.info["n_computed_tracks"] >= 60, (fragmented, res.info)
+
+
 def test_custom_marker_set_aml62_self(monkeypatch):
     """62-marker AML set: template from aml_kneeltoprone_labelled, labeling that trial with its
     labels hidden (fragmented, shuffled).
