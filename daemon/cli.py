@@ -5,6 +5,7 @@
     kdlabel model build TRIAL.c3d --marker-set cmu41|pig|SET.toml -o model.json
     kdlabel model show MODEL
     kdlabel label IN.c3d -m MODEL -o OUT.c3d [--method ...] [--report r.json]
+    kdlabel label A.c3d B.c3d ... -m MODEL -o FOLDER [--jobs N] [--skip-existing]
     kdlabel eval OUT.c3d --truth TRUTH.c3d [-m MODEL] [--json]
     kdlabel demo [--seed N] [--marker-set cmu41|pig]
     kdlabel daemon ...     (kdlabel.daemon.daemon_cli)
@@ -126,6 +127,16 @@ def _non_negative_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not value >= 0 or value == float("inf"):
         raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
     return value
 
 
@@ -260,15 +271,8 @@ def _cmd_model_show(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------
 
 
-def _cmd_label(args: argparse.Namespace) -> int:
-    from kdlabel.replay.offline import LABEL_STAGES, label_file
-    from kdlabel.replay.progress import StageProgress
-
-    title = f"labeling {args.input}"
-    with StageProgress(LABEL_STAGES, title=title, stream=sys.stderr,
-                       enabled=args.progress) as bar:
-        report = label_file(args.input, model_spec=args.model, out_path=args.output,
-                            method=args.method, report_path=args.report, progress=bar)
+def _label_lines(report: dict, report_path: str | None) -> list[str]:
+    """The summary of one labeled file, as ``kdlabel label`` prints it."""
     markers = report["markers"]
     n_markers = len(markers)
     n_frames = report["n_frames"]
@@ -293,10 +297,80 @@ def _cmd_label(args: argparse.Namespace) -> int:
         f"  time: {stages}; total {timings['total']:.2f} s"
         + (f" ({fps:.0f} frames/s labeling)" if fps else "")
     )
-    if args.report:
-        lines.append(f"  report: {args.report}")
-    sys.stdout.write("\n".join(lines) + "\n")
+    if report_path:
+        lines.append(f"  report: {report_path}")
+    return lines
+
+
+def _is_batch(args: argparse.Namespace) -> bool:
+    """Several inputs, or an output that names a folder: label into a folder."""
+    out = args.output
+    return (len(args.input) > 1 or os.path.isdir(out)
+            or out.endswith(("/", os.sep)) or (os.altsep is not None and out.endswith(os.altsep)))
+
+
+def _cmd_label(args: argparse.Namespace) -> int:
+    from kdlabel.replay.offline import LABEL_STAGES, label_file
+    from kdlabel.replay.progress import StageProgress
+
+    if _is_batch(args):
+        return _cmd_label_batch(args)
+    if args.jobs != 1:
+        logger.info("--jobs %d: one input, labeled in this process", args.jobs)
+    (in_path,) = args.input
+    if args.skip_existing and os.path.exists(args.output):
+        sys.stdout.write(f"{args.output}: exists, skipped (--skip-existing)\n")
+        return 0
+    title = f"labeling {in_path}"
+    with StageProgress(LABEL_STAGES, title=title, stream=sys.stderr,
+                       enabled=args.progress) as bar:
+        report = label_file(in_path, model_spec=args.model, out_path=args.output,
+                            method=args.method, report_path=args.report, progress=bar)
+    sys.stdout.write("\n".join(_label_lines(report, args.report)) + "\n")
     return 0
+
+
+def _cmd_label_batch(args: argparse.Namespace) -> int:
+    import time
+
+    from kdlabel.replay.batch import label_files, plan_batch
+    from kdlabel.replay.offline import LABEL_STAGES
+    from kdlabel.replay.progress import StageProgress
+
+    t0 = time.perf_counter()
+    plans = plan_batch(args.input, args.output, report_folder=args.report)
+    index = {p.input: k for k, p in enumerate(plans)}
+    n = len(plans)
+
+    def progress(plan):
+        return StageProgress(LABEL_STAGES, title=f"[{index[plan.input] + 1}/{n}] labeling {plan.input}",
+                             stream=sys.stderr, enabled=args.progress)
+
+    def done(outcome):
+        if outcome.skipped:
+            sys.stdout.write(f"{outcome.output}: exists, skipped (--skip-existing)\n")
+        elif outcome.ok:
+            sys.stdout.write("\n".join(_label_lines(outcome.report, plans[index[outcome.input]].report))
+                             + "\n")
+        else:
+            _error(outcome.error)
+        sys.stdout.flush()
+
+    outcomes = label_files(plans, model_spec=args.model, method=args.method, jobs=args.jobs,
+                           skip_existing=args.skip_existing, on_done=done,
+                           progress_factory=progress if args.jobs == 1 else None)
+    failed = [o for o in outcomes if not o.ok]
+    skipped = sum(o.skipped for o in outcomes)
+    n_ok = n - len(failed) - skipped
+    text = f"labeled {n_ok} of {n} files"
+    if skipped:
+        text += f", {skipped} skipped"
+    if failed:
+        text += f", {len(failed)} failed ({', '.join(os.path.basename(o.input) for o in failed)})"
+    sys.stdout.write(f"{text} in {time.perf_counter() - t0:.1f} s\n")
+    if any(o.internal for o in failed):
+        return 1
+    return 2 if failed else 0
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
@@ -552,16 +626,26 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
         description="Label the points of a C3D trial (its labels are ignored) and write a C3D "
         "file with one point per model marker, then the unidentified points *0, *1, ...; "
         "frames, rate, units and analogs as in the input.")
-    label.add_argument("input", metavar="IN.c3d", help="trial to label")
+    label.add_argument("input", metavar="IN.c3d", nargs="+",
+                       help="trial(s) to label; several go into the folder -o names, each under "
+                       "its own file name")
     label.add_argument("-m", "--model", required=True, metavar="MODEL",
                        help="built-in model (cmu41, pig) or model JSON from 'model build'")
     label.add_argument("-o", "--output", required=True, metavar="OUT.c3d",
-                       help="labeled C3D file to write")
+                       help="labeled C3D file to write; with several inputs (or a name ending "
+                       "in /, or an existing folder) the folder to write them into, created "
+                       "if needed")
     label.add_argument("--method", choices=METHODS, default="local-kdtree",
                        help="labeling method (default: local-kdtree; similarity-kdtree is the "
                        "per-frame baseline)")
     label.add_argument("--report", metavar="REPORT.json",
-                       help="also write a JSON report (confidence, segments, timings)")
+                       help="also write a JSON report (confidence, segments, timings); when "
+                       "labeling into a folder, the folder for one NAME.json per input")
+    label.add_argument("-j", "--jobs", type=_positive_int, default=1, metavar="N",
+                       help="label that many files at once, in worker processes (default: 1)")
+    label.add_argument("--skip-existing", action="store_true",
+                       help="leave inputs whose output file exists alone (resume a run; "
+                       "outputs are written atomically, so none is partial)")
     label.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
                        help="progress bar on stderr (default: when stderr is a terminal)")
     label.set_defaults(_kd_handler=_cmd_label)

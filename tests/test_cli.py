@@ -476,6 +476,113 @@ def test_label_refuses_to_overwrite_its_input(capsys, synthetic):
 
 
 # --------------------------------------------------------------------------
+# label: several files into a folder
+
+
+@pytest.fixture(scope="module")
+def archive(synthetic, tmp_path_factory):
+    """Two copies of the synthetic input under other names, a text file and a trial with five
+    markers: what an archive of unlabeled trials holds."""
+    import shutil
+
+    folder = tmp_path_factory.mktemp("archive")
+    good = [folder / "walk_a.c3d", folder / "walk_b.c3d"]
+    for path in good:
+        shutil.copyfile(synthetic["unlabeled"], path)
+    text = folder / "notes.c3d"
+    text.write_text("this is not a C3D file\n" * 40)
+    trial = generate_trial(marker_set="cmu41", motion="walk", duration_s=2.0, rate_hz=RATE_HZ,
+                           seed=2, noise_mm=0.5)
+    keep = [trial.labels.index(m) for m in ("LFWT", "RFWT", "LBWT", "RBWT", "C7")]
+    five = folder / "five.c3d"
+    write_new_c3d(five, labels=[f"*{k}" for k in range(5)], points_mm=trial.points_mm[:, keep],
+                  rate_hz=RATE_HZ)
+    return {"good": good, "bad": [text, five], "all": [good[0], text, good[1], five]}
+
+
+@pytest.mark.parametrize("jobs", ["1", "2"])
+def test_label_several_files_into_a_folder(capsys, archive, labeled, tmp_path, jobs):
+    out_dir, rep_dir = tmp_path / "labeled", tmp_path / "reports"
+    code, out, err = run(capsys, "label", *map(str, archive["all"]), "-m", "cmu41", "-o", str(out_dir),
+                         "--report", str(rep_dir), "-j", jobs, "--no-progress")
+    assert code == 2, (out, err)  # two inputs could not be labeled
+    # One line per failed file, each naming it; the others labeled all the same.
+    errors = err.strip().splitlines()
+    assert len(errors) == 2 and all(line.startswith("kdlabel: error: ") for line in errors), err
+    for bad in archive["bad"]:
+        assert sum(str(bad) in line for line in errors) == 1, err
+        assert not (out_dir / bad.name).exists() and not (rep_dir / f"{bad.stem}.json").exists()
+    assert "Traceback" not in err
+    assert out.strip().splitlines()[-1].startswith("labeled 2 of 4 files, 2 failed (notes.c3d, five.c3d)")
+    reference = read_c3d(labeled["out"])
+    for good in archive["good"]:
+        got = read_c3d(out_dir / good.name)
+        assert got.labels == reference.labels
+        np.testing.assert_array_equal(got.raw_points, reference.raw_points)
+        report = json.loads((rep_dir / f"{good.stem}.json").read_text())
+        assert (report["input"], report["output"]) == (str(good), str(out_dir / good.name))
+        assert f"{out_dir / good.name}: 41 of 41 cmu41 markers labeled" in out
+
+
+def test_label_skip_existing_resumes_a_run(capsys, archive, tmp_path):
+    out_dir = tmp_path / "labeled"
+    first, second = map(str, archive["good"])
+    code, out, _ = run(capsys, "label", first, "-m", "cmu41", "-o", f"{out_dir}/")
+    assert code == 0 and (out_dir / archive["good"][0].name).exists()  # a name ending in /: a folder
+    stamp = (out_dir / archive["good"][0].name).stat().st_mtime_ns
+    code, out, _ = run(capsys, "label", first, second, "-m", "cmu41", "-o", str(out_dir), "--skip-existing")
+    assert code == 0
+    assert "walk_a.c3d: exists, skipped (--skip-existing)" in out
+    assert "labeled 1 of 2 files, 1 skipped" in out
+    assert (out_dir / archive["good"][0].name).stat().st_mtime_ns == stamp
+    assert (out_dir / archive["good"][1].name).exists()
+
+
+def test_label_several_files_plan_errors(capsys, archive, synthetic, tmp_path):
+    a, b = map(str, archive["good"])
+    code, _, err = run(capsys, "label", a, str(synthetic["unlabeled"]), "-m", "cmu41",
+                       "-o", str(synthetic["folder"]))
+    assert code == 2
+    assert_one_line_error(err, "would overwrite an input")
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "walk_a.c3d").write_bytes(archive["good"][0].read_bytes())
+    code, _, err = run(capsys, "label", a, str(other / "walk_a.c3d"), "-m", "cmu41", "-o", str(tmp_path / "o"))
+    assert code == 2
+    assert_one_line_error(err, "both would be written to", "walk_a.c3d")
+    code, _, err = run(capsys, "label", a, a, "-m", "cmu41", "-o", str(tmp_path / "o"))
+    assert code == 2
+    assert_one_line_error(err, "given twice")
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    code, _, err = run(capsys, "label", a, b, "-m", "cmu41", "-o", str(afile))
+    assert code == 2
+    assert_one_line_error(err, "expected a folder", "got a file")
+    code, _, err = run(capsys, "label", a, b, "-m", "cmu4", "-o", str(tmp_path / "o"))
+    assert code == 2
+    assert_one_line_error(err, "unknown model 'cmu4'")  # once, before any file
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_label_several_files_internal_error_in_one(capsys, archive, monkeypatch, tmp_path):
+    real = offline.label_file
+    from kdlabel.replay import batch
+
+    def flaky(in_path, **kwargs):
+        if str(in_path).endswith("walk_a.c3d"):
+            raise RuntimeError("something broke")
+        return real(in_path, **kwargs)
+
+    monkeypatch.setattr(batch, "label_file", flaky)
+    out_dir = tmp_path / "labeled"
+    code, out, err = run(capsys, "label", *map(str, archive["good"]), "-m", "cmu41", "-o", str(out_dir))
+    assert code == 1
+    assert_one_line_error(err, "walk_a.c3d", "internal error: RuntimeError: something broke")
+    assert (out_dir / "walk_b.c3d").exists() and not (out_dir / "walk_a.c3d").exists()
+    assert "labeled 1 of 2 files, 1 failed (walk_a.c3d)" in out
+
+
+# --------------------------------------------------------------------------
 # demo
 
 

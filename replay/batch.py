@@ -1,0 +1,260 @@
+"""Labeling many C3D files in one run (an archive of unlabeled trials).
+
+``kdlabel label A.c3d B.c3d ... -m MODEL -o OUT_FOLDER`` labels every input
+with one model, loaded once, and writes ``OUT_FOLDER/<input file name>``
+(and, with ``--report FOLDER``, ``FOLDER/<input stem>.json``). One file that
+cannot be labeled (unreadable, truncated, lacking most markers) is reported
+in one line and does not stop the others. Outputs are written atomically
+(a temporary file renamed into place), so a run that is interrupted leaves
+no partial file, and ``skip_existing`` resumes it.
+
+With ``jobs`` > 1 the files are labeled in that many worker processes (the
+labeler is single-threaded numpy: on an archive, processes scale with the
+cores).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import logging
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from kdlabel.engine.labeler import LabelingError
+from kdlabel.engine.markersets import MarkerSetError
+from kdlabel.engine.template import Template, TemplateError
+
+from .c3dio import C3DError
+from .modelio import ModelError, load_model
+from .offline import OfflineError, label_file
+
+__all__ = ["BatchPlan", "FileOutcome", "INPUT_ERRORS", "label_files", "plan_batch"]
+
+logger = logging.getLogger(__name__)
+
+#: Errors that mean "this input (or the file system) is the problem", not a bug.
+INPUT_ERRORS: tuple[type[BaseException], ...] = (
+    C3DError, ModelError, OfflineError, LabelingError, MarkerSetError, TemplateError, OSError,
+)
+
+
+@dataclass(frozen=True)
+class BatchPlan:
+    """Where one input's labeled file (and report) go."""
+
+    input: str
+    output: str
+    report: str | None
+
+
+@dataclass(frozen=True)
+class FileOutcome:
+    """What happened to one input.
+
+    Attributes
+    ----------
+    input, output : str
+    report : dict or None
+        :func:`~kdlabel.replay.offline.label_file`'s report; None when the
+        file failed or was skipped.
+    error : str or None
+        One-line message (it names the file) when the file failed.
+    internal : bool
+        The failure is an unexpected error (a bug), not a bad input.
+    skipped : bool
+        The output existed and ``skip_existing`` was set.
+    seconds : float
+        Wall time spent on this file.
+    """
+
+    input: str
+    output: str
+    report: dict | None = None
+    error: str | None = None
+    internal: bool = False
+    skipped: bool = False
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split()) or "no message"
+
+
+def plan_batch(
+    inputs: Sequence[str | os.PathLike],
+    out_folder: str | os.PathLike,
+    *,
+    report_folder: str | os.PathLike | None = None,
+) -> list[BatchPlan]:
+    """Output (and report) path of every input, checked before anything is labeled.
+
+    Raises
+    ------
+    OfflineError
+        No inputs; an input given twice; two inputs with the same file name
+        (they would write the same output); an output that would be one of
+        the inputs; an output or report folder that is a file.
+    """
+    ins = [os.fspath(p) for p in inputs]
+    if not ins:
+        raise OfflineError("inputs: expected at least one C3D file, got none")
+    out_dir = os.fspath(out_folder)
+    rep_dir = os.fspath(report_folder) if report_folder is not None else None
+    for folder, what in ((out_dir, "output"), (rep_dir, "report")):
+        if folder is not None and os.path.exists(folder) and not os.path.isdir(folder):
+            raise OfflineError(f"{folder}: expected a folder for the {what}s of several inputs, "
+                               "got a file")
+    seen: dict[str, str] = {}
+    by_name: dict[str, str] = {}
+    for p in ins:
+        key = os.path.normcase(os.path.abspath(p))
+        if key in seen:
+            raise OfflineError(f"{p}: given twice as input")
+        seen[key] = p
+        name = os.path.basename(p)
+        if not name:
+            raise OfflineError(f"{p}: expected a C3D file, got a folder name")
+        if name in by_name:
+            raise OfflineError(f"{by_name[name]} and {p}: both would be written to "
+                               f"{os.path.join(out_dir, name)} (label them into different folders)")
+        by_name[name] = p
+    plans = []
+    for p in ins:
+        name = os.path.basename(p)
+        out = os.path.join(out_dir, name)
+        if os.path.normcase(os.path.abspath(out)) in seen:
+            raise OfflineError(f"{out}: the output would overwrite an input (choose another "
+                               "output folder)")
+        report = None
+        if rep_dir is not None:
+            report = os.path.join(rep_dir, os.path.splitext(name)[0] + ".json")
+        plans.append(BatchPlan(input=p, output=out, report=report))
+    return plans
+
+
+# One model per worker process, set by _init_worker.
+_WORKER_MODEL: Template | None = None
+
+
+def _init_worker(template: Template) -> None:
+    global _WORKER_MODEL
+    _WORKER_MODEL = template
+
+
+def _label_one(plan: BatchPlan, template: Template | None, method: str,
+               progress_factory: Callable | None = None) -> FileOutcome:
+    model = template if template is not None else _WORKER_MODEL
+    t = time.perf_counter()
+    try:
+        if progress_factory is not None:
+            with progress_factory(plan) as bar:
+                report = label_file(plan.input, model_spec=model, out_path=plan.output, method=method,
+                                    report_path=plan.report, progress=bar)
+        else:
+            report = label_file(plan.input, model_spec=model, out_path=plan.output, method=method,
+                                report_path=plan.report)
+    except INPUT_ERRORS as exc:
+        msg = _one_line(exc)
+        if plan.input not in msg:
+            msg = f"{plan.input}: {msg}"
+        return FileOutcome(plan.input, plan.output, error=msg, seconds=time.perf_counter() - t)
+    except Exception as exc:  # a bug: reported for this file, the others still run
+        logger.debug("%s: internal error", plan.input, exc_info=True)
+        return FileOutcome(plan.input, plan.output, internal=True,
+                           error=f"{plan.input}: internal error: {type(exc).__name__}: {_one_line(exc)}",
+                           seconds=time.perf_counter() - t)
+    return FileOutcome(plan.input, plan.output, report=report, seconds=time.perf_counter() - t)
+
+
+def label_files(
+    plans: Sequence[BatchPlan],
+    *,
+    model_spec: str | Template,
+    method: str = "local-kdtree",
+    jobs: int = 1,
+    skip_existing: bool = False,
+    on_done: Callable[[FileOutcome], None] | None = None,
+    progress_factory: Callable | None = None,
+) -> list[FileOutcome]:
+    """Label every planned input with one model; failures are reported, not raised.
+
+    Parameters
+    ----------
+    plans : sequence of BatchPlan
+        From :func:`plan_batch`.
+    model_spec : str or Template
+        Built-in model name or model JSON (loaded once), or a Template.
+    method : str, default "local-kdtree"
+    jobs : int, default 1
+        Worker processes; 1 labels in this process, in input order.
+    skip_existing : bool, default False
+        Leave inputs whose output file exists alone (resume a run).
+    on_done : callable, optional
+        Called with each :class:`FileOutcome` as soon as it is known
+        (completion order when ``jobs`` > 1).
+    progress_factory : callable, optional
+        ``plan -> StageProgress`` for each file (``jobs`` == 1 only).
+
+    Returns
+    -------
+    list of FileOutcome
+        In the order of *plans*.
+
+    Raises
+    ------
+    OfflineError
+        When ``jobs`` < 1 or the output or report folder cannot be created.
+    ModelError
+        When the model cannot be loaded (before any file is labeled).
+    """
+    if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
+        raise OfflineError(f"jobs: expected an integer >= 1, got {jobs!r}")
+    template = model_spec if isinstance(model_spec, Template) else load_model(model_spec)
+    folders = {os.path.dirname(os.path.abspath(p.output)) for p in plans}
+    folders |= {os.path.dirname(os.path.abspath(p.report)) for p in plans if p.report is not None}
+    for folder in sorted(folders):
+        try:
+            os.makedirs(folder, exist_ok=True)
+        except OSError as exc:
+            raise OfflineError(f"{folder}: cannot create the folder ({_one_line(exc)})") from None
+    outcomes: dict[int, FileOutcome] = {}
+    todo = []
+    for k, plan in enumerate(plans):
+        if skip_existing and os.path.exists(plan.output):
+            outcomes[k] = FileOutcome(plan.input, plan.output, skipped=True)
+            if on_done is not None:
+                on_done(outcomes[k])
+        else:
+            todo.append(k)
+    n_workers = min(jobs, len(todo))
+    if n_workers <= 1:
+        for k in todo:
+            outcomes[k] = _label_one(plans[k], template, method, progress_factory)
+            if on_done is not None:
+                on_done(outcomes[k])
+    else:
+        with concurrent.futures.ProcessPoolExecutor(max_workers=n_workers, initializer=_init_worker,
+                                                    initargs=(template,)) as pool:
+            futures = {pool.submit(_label_one, plans[k], None, method): k for k in todo}
+            try:
+                for fut in concurrent.futures.as_completed(futures):
+                    k = futures[fut]
+                    try:
+                        outcomes[k] = fut.result()
+                    except Exception as exc:  # the worker process died (killed, out of memory)
+                        outcomes[k] = FileOutcome(
+                            plans[k].input, plans[k].output, internal=True,
+                            error=f"{plans[k].input}: the worker process failed: "
+                                  f"{type(exc).__name__}: {_one_line(exc)}")
+                    if on_done is not None:
+                        on_done(outcomes[k])
+            except BaseException:
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
+    return [outcomes[k] for k in range(len(plans))]
