@@ -1710,10 +1710,21 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
             return total < best[0] - _TIE * max(1.0, abs(best[0]))
         return budget == np.inf or total < budget - _TIE * max(1.0, abs(budget))
 
+    # Lowest total (this segment and its subtree) reached by each hypothesis tried, or a
+    # lower bound of it where branch and bound cut it short: the margin the labeling wins by.
+    reached: dict = {}
+
+    def note(res, value, exact=False):
+        key = frozenset(res.tracks.items())
+        old = reached.get(key)
+        if old is None or value < old[0]:
+            reached[key] = (value, exact, res.score)
+
     def run(candidates, scales_to=(None,)):
         nonlocal best
         for res in candidates:
             if not beats(res.score):
+                note(res, res.score)  # its subtree costs >= 0
                 continue
             for scale_to in scales_to:
                 # A root hypothesis at another subject scale than the usual one must be clearly
@@ -1730,19 +1741,23 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
                     bound = np.inf if limit == np.inf else limit - total
                     got = _solve(mt, template, child.name, st, depth + 1, bound)
                     if got is None:
+                        note(res, total + max(bound, 0.0) - pen)  # the child could not beat its bound
                         total = None
                         break
                     c_total, st, c_segs = got
                     total += c_total
                     segs += c_segs
                     if not beats(total):
+                        note(res, total - pen)
                         total = None
                         break
                 if depth == 0 and log.isEnabledFor(logging.DEBUG):
                     log.debug("root hypothesis %s at scale %.3f: %s", sorted(res.tracks.values()), st[3],
                               "bounded" if total is None else f"{total - pen:.2f} (+{pen:.0f})")
-                if total is not None and beats(total):
-                    best = (total - pen, st, segs)
+                if total is not None:
+                    note(res, total - pen, exact=True)
+                    if beats(total):
+                        best = (total - pen, st, segs)
 
     run(results)
     unsettled = (best is not None and depth == 0 and mt.try_scale_alts and mt.o.scale_alternatives
@@ -1779,7 +1794,46 @@ def _solve(mt, template, seg_name, state, depth, budget=np.inf):
                                      also_missable=shared)
             again = [r for r in again if any(m not in r.tracks for m in shared)][:branch]
             run(again)
+    if best is not None and best[2] and best[2][0].tracks:
+        best = _decision_confidence(best, state, reached, every if results else [])
     return best
+
+
+def _decision_confidence(best, state, reached, every):
+    """The best labeling with its segment's confidence set by the margin of the decision.
+
+    A hypothesis is often chosen over others that fit the segment alone better, because its
+    subtree fits far better (a pelvis that the whole body confirms; a thigh whose shank and foot
+    find their points): its own margin is then negative, and said nothing. The margin here is
+    the lowest total (segment and subtree) any other hypothesis reached, less the chosen one's;
+    hypotheses not tried with their subtree, or cut short by branch and bound, count by their
+    own score's margin (their subtree assumed to cost as much as the chosen one's) where their
+    bound says less. A label's confidence is ``1 - exp(-margin)`` over the hypotheses that
+    label its marker otherwise; the segment's reported margin is over all of them.
+    """
+    total, st, segs = best
+    chosen = segs[0]
+    key = frozenset(chosen.tracks.items())
+    # (tracks, margin) of every other hypothesis. Cut short, a hypothesis is known to cost at
+    # least the bound it failed to beat (often the best total itself): then its own score's
+    # margin says more.
+    alts = [(dict(k), v - total if exact else max(v - total, own - chosen.score))
+            for k, (v, exact, own) in reached.items() if k != key]
+    alts += [(r.tracks, r.score - chosen.score) for r in every
+             if frozenset(r.tracks.items()) != key and frozenset(r.tracks.items()) not in reached]
+    margin = min((m for _, m in alts), default=np.inf)
+    if not np.isfinite(margin) and np.isfinite(chosen.margin):
+        margin = chosen.margin
+    tm, tc, mk, scale = st
+    mk0 = state[2]
+    tc = tc.copy()
+    for mkr, tr in chosen.tracks.items():
+        if mk0[mkr] < 0 and mk[mkr] == tr:
+            # A label is as sure as the closest alternative that labels that marker otherwise
+            # (one that differs only in another marker says nothing about this one).
+            m_k = min((m for t, m in alts if t.get(mkr) != tr), default=np.inf)
+            tc[tr] = 1.0 - np.exp(-max(m_k, 0.0)) if np.isfinite(m_k) else 1.0
+    return total, (tm, tc, mk, scale), [replace(chosen, margin=float(margin)), *segs[1:]]
 
 
 def _subtree_size(ms, name):

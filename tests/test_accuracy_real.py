@@ -75,10 +75,11 @@ CASES = [
 
 
 def run_case(marker_set, template_source, trial_name, *, seed=0, fragmented=True, absent=(), hidden=None,
-             markers_only=False):
+             markers_only=False, with_truth=False):
     """Label a shared trial (labels hidden); ``absent``: markers removed from it first;
     ``hidden``: (marker, lo, hi), that marker removed from fraction lo to hi of the frames;
-    ``markers_only``: every point that is not one of the marker set's markers removed first."""
+    ``markers_only``: every point that is not one of the marker set's markers removed first;
+    ``with_truth``: also return the marker index of every input column (-1: no marker)."""
     ms = builtin_marker_set(marker_set)
     tmpl = _template(marker_set, template_source)
     trial = read_c3d(shared_path(trial_name))
@@ -97,6 +98,8 @@ def run_case(marker_set, template_source, trial_name, *, seed=0, fragmented=True
         pts, col_marker = pts[:, keep], col_marker[keep]
     x, truth = unlabeled_input(pts, col_marker, rate_hz=trial.rate_hz, seed=seed, fragmented=fragmented)
     res = label_trial(x, tmpl, rate_hz=trial.rate_hz)
+    if with_truth:
+        return score(res.assignment, truth, x, ms), res, truth
     return score(res.assignment, truth, x, ms), res
 
 
@@ -287,6 +290,69 @@ def test_pycgm_plug_in_gait_markers_alone_with_the_builtin_template():
     assert sc.correct >= 0.92, msg
     assert sc.false <= 0.03, msg
     assert set(sc.per_marker_false) <= {"RTIB", "RANK", "RBHD"}, msg
+
+
+def _confidences(res, truth):
+    """Confidence of the correct and of the false labels of a labeling."""
+    a = res.assignment
+    lab = a >= 0
+    correct = lab & (truth[np.maximum(a, 0)] == np.arange(a.shape[1])[None])
+    conf = np.asarray(res.confidence)
+    return conf[correct], conf[lab & ~correct]
+
+
+def test_confidence_tells_false_labels_apart():
+    """A label's confidence comes from the margin by which the matching chose it. A segment is
+    often chosen over hypotheses that fit it alone better, because its subtree fits far better
+    (a pelvis the whole body confirms, a thigh whose shank and foot find their points); its own
+    margin was then negative and its labels got 0. The margin is now that of the decision: the
+    lowest total (segment and subtree) another hypothesis labeling the marker otherwise reached.
+    pycgm_test_movement with the built-in template (28 % of its labels false): correct labels
+    under 0.5 31.5 % -> 7.6 %, false ones 66.8 % -> 55.5 %, AUC 0.772 -> 0.837. cmu_07_01 with
+    the built-in template (all correct): under 0.5 13.1 % -> 1.4 %."""
+    sc, res, truth = run_case("pig", "builtin", "pycgm_test_movement.c3d", with_truth=True)
+    ok, bad = _confidences(res, truth)
+    assert bad.size > 1000, sc  # the case has false labels to tell apart
+    auc = (ok[:, None] > bad[None]).mean() + 0.5 * (ok[:, None] == bad[None]).mean()
+    msg = (f"AUC {auc:.3f}; correct under 0.5 {np.mean(ok < 0.5):.3f}, false under 0.5 "
+           f"{np.mean(bad < 0.5):.3f}; {sc}")
+    assert auc >= 0.8, msg
+    assert np.mean(ok < 0.5) <= 0.15, msg
+    assert np.mean(bad < 0.5) >= 0.45, msg
+    sc, res, truth = run_case("cmu41", "builtin", "cmu_07_01.c3d", with_truth=True)
+    ok, bad = _confidences(res, truth)
+    assert bad.size == 0 and np.mean(ok < 0.5) <= 0.05, f"correct under 0.5 {np.mean(ok < 0.5):.3f}; {sc}"
+
+
+def _median_mm(trial, a, b):
+    names = [n.split(":")[-1] for n in trial.names]
+    pa, pb = trial.points_mm[:, names.index(a)], trial.points_mm[:, names.index(b)]
+    return float(np.nanmedian(np.linalg.norm(pa - pb, axis=1)))
+
+
+@pytest.mark.parametrize("fragmented", [True, False], ids=["fragmented", "recorded"])
+def test_pig_static_with_the_builtin_template_once_its_wrist_labels_are_fixed(fragmented):
+    """pig_BELT_C_static (0.8 s, arms held out) with the built-in template: 94.3 % correct,
+    5.7 % false, all of it LWRA and LWRB, the other way round from the file. The file is wrong
+    there: its LWRA lies nearer LELB than its LWRB (216 against 233 mm), where the same subject's
+    motion trial and both trials' right arms have WRA 13-16 mm farther from the elbow than WRB
+    (``model build`` says so too, and swaps them). With those two labels exchanged in the truth
+    the labeling is 100 % correct."""
+    static, motion = (read_c3d(shared_path(f)) for f in ("pig_BELT_C_static.c3d", "pig_BELT_C_motion.c3d"))
+    for trial in (static, motion):
+        assert _median_mm(trial, "RELB", "RWRA") > _median_mm(trial, "RELB", "RWRB") + 10
+    assert _median_mm(motion, "LELB", "LWRA") > _median_mm(motion, "LELB", "LWRB") + 10
+    assert _median_mm(static, "LELB", "LWRA") < _median_mm(static, "LELB", "LWRB") - 10  # swapped
+    ms = builtin_marker_set("pig")
+    usable = ~static.is_model_output
+    col_marker = truth_markers([n for n, u in zip(static.names, usable) if u], ms)
+    a, b = ms.index("LWRA"), ms.index("LWRB")
+    fixed = np.where(col_marker == a, b, np.where(col_marker == b, a, col_marker))
+    x, truth = unlabeled_input(static.points_mm[:, usable], fixed, rate_hz=static.rate_hz, seed=0,
+                               fragmented=fragmented)
+    res = label_trial(x, _template("pig", "builtin"), rate_hz=static.rate_hz)
+    sc = score(res.assignment, truth, x, ms)
+    assert sc.correct >= CORRECT_MIN and sc.false <= FALSE_MAX, f"{sc}; false {sc.per_marker_false}"
 
 
 def test_elimination_needs_a_track_as_steady_as_the_segment():
