@@ -290,6 +290,10 @@ def _label_lines(report: dict, report_path: str | None) -> list[str]:
            if m["frames_labeled"] > 0 and m["confidence"] < 0.5]
     if low:
         lines.append(f"  low confidence: {', '.join(low)}")
+    n_low = sum(m.get("frames_low_confidence", 0) for m in markers)
+    if n_low:
+        lines.append(f"  labels under 0.5 confidence: {n_low} of {labeled} marker-frames"
+                     + (" (frame spans per marker in the report)" if report_path else ""))
     timings = report["timings_s"]
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in timings.items() if k != "total")
     fps = report["fps"]

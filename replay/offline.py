@@ -51,6 +51,7 @@ __all__ = [
     "build_model",
     "label_file",
     "labeled_output",
+    "low_confidence_spans",
     "run_demo",
 ]
 
@@ -370,6 +371,34 @@ class _NoProgress:
         return contextlib.nullcontext()
 
 
+#: Labels under this confidence are listed in the report for review.
+LOW_CONFIDENCE = 0.5
+#: Low-confidence runs this close (seconds) are reported as one span.
+LOW_CONFIDENCE_MERGE_S = 0.1
+
+
+def low_confidence_spans(low: np.ndarray, *, merge_gap: int = 1) -> list[list[int]]:
+    """Runs of True in *low* as ``[first, last]`` frame indices (inclusive).
+
+    Parameters
+    ----------
+    low : ndarray of shape (n_frames,) bool
+    merge_gap : int, default 1
+        Runs separated by at most this many frames are one span.
+    """
+    low = np.asarray(low, dtype=bool)
+    if low.ndim != 1:
+        raise ValueError(f"low: expected shape (n_frames,), got {low.shape}")
+    edges = np.diff(np.concatenate(([0], low.view(np.int8), [0])))
+    starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    if starts.size == 0:
+        return []
+    keep = np.concatenate(([True], starts[1:] - ends[:-1] - 1 > merge_gap))
+    first = starts[keep]
+    last = np.concatenate((ends[:-1][keep[1:]], ends[-1:]))
+    return [[int(a), int(b)] for a, b in zip(first, last)]
+
+
 def label_file(
     in_path: str | os.PathLike,
     *,
@@ -403,7 +432,12 @@ def label_file(
     report : dict
         JSON-ready: ``input``, ``output``, ``model``, ``method``,
         ``marker_set``, ``n_frames``, ``rate_hz``, ``markers`` (per marker:
-        ``name``, ``confidence``, ``frames_labeled``, ``fraction_labeled``),
+        ``name``, ``confidence`` (mean over its labeled frames),
+        ``frames_labeled``, ``fraction_labeled``, ``frames_low_confidence``
+        (labeled under :data:`LOW_CONFIDENCE`) and ``low_confidence_spans``,
+        ``[first, last]`` frame indices into the file, 0 = its first frame,
+        runs closer than :data:`LOW_CONFIDENCE_MERGE_S` joined: where to
+        look when checking the labels),
         ``n_markers_found``, ``segments``, ``timings_s`` (read, model, the
         labeler's stages, write (with freeing ezc3d's copy of the input),
         total), ``fps`` (frames per second of
@@ -486,6 +520,8 @@ def label_file(
     seen = assign >= 0
     frames_labeled = seen.sum(axis=0)
     confidence = result.marker_confidence
+    merge_gap = max(1, int(round(LOW_CONFIDENCE_MERGE_S * trial.rate_hz)))
+    low = seen & (np.asarray(result.confidence) < LOW_CONFIDENCE)
     n = trial.n_frames
     report = {
         "input": in_str,
@@ -506,6 +542,8 @@ def label_file(
                 "confidence": round(float(confidence[k]), 4),
                 "frames_labeled": int(frames_labeled[k]),
                 "fraction_labeled": round(float(frames_labeled[k]) / n, 4) if n else 0.0,
+                "frames_low_confidence": int(low[:, k].sum()),
+                "low_confidence_spans": low_confidence_spans(low[:, k], merge_gap=merge_gap),
             }
             for k, name in enumerate(ms.markers)
         ],

@@ -300,6 +300,46 @@ def test_label_file_output_structure_with_known_assignment(tmp_path, monkeypatch
     assert report["n_markers_found"] == 3
 
 
+def test_low_confidence_spans():
+    low = np.array([0, 1, 1, 0, 0, 1, 0, 1, 1, 1, 0, 0, 0, 1], bool)
+    assert offline.low_confidence_spans(low) == [[1, 2], [5, 9], [13, 13]]
+    assert offline.low_confidence_spans(low, merge_gap=2) == [[1, 9], [13, 13]]
+    assert offline.low_confidence_spans(low, merge_gap=0) == [[1, 2], [5, 5], [7, 9], [13, 13]]
+    assert offline.low_confidence_spans(np.zeros(4, bool)) == []
+    assert offline.low_confidence_spans(np.ones(3, bool)) == [[0, 2]]
+    with pytest.raises(ValueError, match="expected shape"):
+        offline.low_confidence_spans(np.zeros((2, 2), bool))
+
+
+def test_report_lists_the_low_confidence_frames(tmp_path, monkeypatch):
+    n_frames = 100
+    pts = np.random.default_rng(1).uniform(-500.0, 500.0, (n_frames, 3, 3))
+    inp = tmp_path / "in.c3d"
+    write_new_c3d(inp, labels=["a", "b", "c"], points_mm=pts, rate_hz=100.0)
+    ms = builtin_marker_set("cmu41")
+    assign = np.full((n_frames, ms.n_markers), -1)
+    assign[:, 0], assign[:50, 1] = 0, 1
+    conf = (assign >= 0).astype(np.float32)
+    conf[10:20, 0] = 0.2   # two runs 5 frames apart (< 0.1 s at 100 Hz): one span
+    conf[25:30, 0] = 0.3
+    conf[60:62, 0] = 0.4   # another, 30 frames on
+    conf[60:70, 1] = 0.1   # not labeled there: not listed
+
+    def fake_label_trial(points_mm, template, *, rate_hz, method="local-kdtree", options=None):
+        return LabelResult(markers=template.markers, assignment=assign, confidence=conf, method=method,
+                           segments=[], timings_s={"labeling": 0.0},
+                           info={"n_frames": n_frames, "n_columns": 3})
+
+    monkeypatch.setattr(offline, "label_trial", fake_label_trial)
+    report = offline.label_file(inp, model_spec="cmu41", out_path=tmp_path / "out.c3d",
+                                report_path=tmp_path / "r.json")
+    first, second = report["markers"][:2]
+    assert first["frames_low_confidence"] == 17
+    assert first["low_confidence_spans"] == [[10, 29], [60, 61]]
+    assert second["frames_low_confidence"] == 0 and second["low_confidence_spans"] == []
+    assert json.loads((tmp_path / "r.json").read_text())["markers"][0]["low_confidence_spans"] == [[10, 29], [60, 61]]
+
+
 def test_label_file_keeps_analogs_and_leaves_out_model_outputs(tmp_path, monkeypatch):
     src = shared_path("pig_BELT_C_motion.c3d")
     inp = read_c3d(src)
