@@ -10,7 +10,9 @@ no partial file, and ``skip_existing`` resumes it.
 
 With ``jobs`` > 1 the files are labeled in that many worker processes (the
 labeler is single-threaded numpy: on an archive, processes scale with the
-cores).
+cores). The workers ignore SIGINT; on ``KeyboardInterrupt`` the parent
+starts no other file, lets those being labeled finish (and reports them),
+then raises it again.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from __future__ import annotations
 import concurrent.futures
 import logging
 import os
+import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -143,8 +146,11 @@ _WORKER_MODEL: Template | None = None
 
 
 def _init_worker(template: Template) -> None:
+    """A worker process: the model, and SIGINT left to the parent (a Ctrl-C reaches the whole
+    process group; the parent lets the files being labeled finish and starts no other)."""
     global _WORKER_MODEL
     _WORKER_MODEL = template
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _label_one(plan: BatchPlan, template: Template | None, method: str,
@@ -241,10 +247,18 @@ def label_files(
     else:
         with concurrent.futures.ProcessPoolExecutor(max_workers=n_workers, initializer=_init_worker,
                                                     initargs=(template,)) as pool:
-            futures = {pool.submit(_label_one, plans[k], None, method): k for k in todo}
-            try:
-                for fut in concurrent.futures.as_completed(futures):
-                    k = futures[fut]
+            # At most one file per worker in flight: on an interrupt, only those are finished.
+            queue = list(reversed(todo))
+            running: dict = {}
+
+            def submit():
+                while queue and len(running) < n_workers:
+                    k = queue.pop()
+                    running[pool.submit(_label_one, plans[k], None, method)] = k
+
+            def collect(futures):
+                for fut in futures:
+                    k = running.pop(fut)
                     try:
                         outcomes[k] = fut.result()
                     except Exception as exc:  # the worker process died (killed, out of memory)
@@ -254,7 +268,18 @@ def label_files(
                                   f"{type(exc).__name__}: {_one_line(exc)}")
                     if on_done is not None:
                         on_done(outcomes[k])
-            except BaseException:
-                pool.shutdown(wait=True, cancel_futures=True)
+
+            try:
+                submit()
+                while running:
+                    done, _ = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+                    collect(done)
+                    submit()
+            except KeyboardInterrupt:
+                # The workers ignore SIGINT (see _init_worker): the files being labeled are
+                # finished and reported, none is started.
+                logger.warning("interrupted: finishing the %d file(s) being labeled", len(running))
+                queue.clear()
+                collect(list(concurrent.futures.as_completed(running)))
                 raise
     return [outcomes[k] for k in range(len(plans))]

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import re
 from importlib.metadata import version
 
@@ -602,6 +603,33 @@ def test_label_several_files_plan_errors(capsys, archive, synthetic, tmp_path):
     assert code == 2
     assert_one_line_error(err, "unknown model 'cmu4'")  # once, before any file
     assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_label_several_files_interrupted(synthetic, tmp_path):
+    """Ctrl-C in the parent (here: raised from the first report) with 2 workers: the file still
+    being labeled is finished and reported, no other is started, and the interrupt goes on."""
+    import shutil
+
+    from kdlabel.replay.batch import label_files, plan_batch
+
+    inputs = []
+    for k in range(4):
+        inputs.append(tmp_path / f"t{k}.c3d")
+        shutil.copyfile(synthetic["unlabeled"], inputs[-1])
+    plans = plan_batch(inputs, tmp_path / "out")
+    seen = []
+
+    def on_done(outcome):
+        seen.append(outcome)
+        if len(seen) == 1:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        label_files(plans, model_spec="cmu41", jobs=2, on_done=on_done)
+    assert len(seen) == 2 and all(o.ok for o in seen)
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == sorted(
+        os.path.basename(o.output) for o in seen)
+    assert {os.path.basename(o.input) for o in seen} == {"t0.c3d", "t1.c3d"}
 
 
 def test_label_several_files_internal_error_in_one(capsys, archive, monkeypatch, tmp_path):
