@@ -130,26 +130,6 @@ def _non_negative_float(text: str) -> float:
     return value
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
-
-
 class _Formatter(logging.Formatter):
     """``kdlabel: warning: message`` (or timestamps and logger names with --debug)."""
 
@@ -587,6 +567,8 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     -------
     argparse.ArgumentParser
     """
+    from kdlabel.replay._argtypes import int_at_least  # argparse and math only
+
     common = _common_flags(top=False)
     parser = argparse.ArgumentParser(
         prog=PROG,
@@ -645,7 +627,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     label.add_argument("--report", metavar="REPORT.json",
                        help="also write a JSON report (confidence, segments, timings); when "
                        "labeling into a folder, the folder for one NAME.json per input")
-    label.add_argument("-j", "--jobs", type=_positive_int, default=1, metavar="N",
+    label.add_argument("-j", "--jobs", type=int_at_least(1), default=1, metavar="N",
                        help="label that many files at once, in worker processes (default: 1)")
     label.add_argument("--skip-existing", action="store_true",
                        help="leave inputs whose output file exists alone (resume a run; "
@@ -683,7 +665,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     demo.add_argument("--motion", action="append",
                       choices=("static", "walk", "rom", "squat", "jump"),
                       help="synthetic motion, repeatable (default: walk and rom)")
-    demo.add_argument("--seed", type=_non_negative_int, default=1,
+    demo.add_argument("--seed", type=int_at_least(0), default=1,
                       help="subject and randomness seed (default: 1)")
     demo.add_argument("--duration-s", type=_positive_float, default=8.0, metavar="S",
                       help="length of every trial, seconds (default: 8)")
@@ -693,7 +675,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
                       help="measurement noise std per coordinate (default: 0.5)")
     demo.add_argument("--soft-tissue-mm", type=_non_negative_float, default=2.0, metavar="MM",
                       help="soft-tissue wobble RMS (default: 2)")
-    demo.add_argument("--ghosts", type=_non_negative_int, default=3,
+    demo.add_argument("--ghosts", type=int_at_least(0), default=3,
                       help="ghost tracks per trial (default: 3)")
     demo.add_argument("--method", choices=METHODS, default="local-kdtree",
                       help="labeling method (default: local-kdtree)")

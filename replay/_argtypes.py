@@ -33,7 +33,10 @@ def fraction(text: str) -> float:
 def int_at_least(low: int):
     """An argparse type for integers >= *low*."""
     def check(text: str) -> int:
-        value = int(text)
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
         if value < low:
             raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text}")
         return value

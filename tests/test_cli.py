@@ -496,13 +496,18 @@ def test_unknown_model_and_marker_set(capsys, tmp_path, synthetic):
     assert_one_line_error(err, "no folder")
 
 
-def test_trial_lacking_most_markers(capsys, tmp_path):
+def _write_five_marker_trial(path):
+    """A 2 s synthetic walk with only the pelvis markers and C7: too few to label."""
     trial = generate_trial(marker_set="cmu41", motion="walk", duration_s=2.0, rate_hz=RATE_HZ,
                            seed=2, noise_mm=0.5)
     keep = [trial.labels.index(m) for m in ("LFWT", "RFWT", "LBWT", "RBWT", "C7")]
-    path = tmp_path / "five.c3d"
     write_new_c3d(path, labels=[f"*{k}" for k in range(5)], points_mm=trial.points_mm[:, keep],
                   rate_hz=RATE_HZ)
+    return path
+
+
+def test_trial_lacking_most_markers(capsys, tmp_path):
+    path = _write_five_marker_trial(tmp_path / "five.c3d")
     code, _, err = run(capsys, "label", str(path), "-m", "cmu41", "-o", str(tmp_path / "o.c3d"))
     assert code == 2
     assert_one_line_error(err)
@@ -532,12 +537,7 @@ def archive(synthetic, tmp_path_factory):
         shutil.copyfile(synthetic["unlabeled"], path)
     text = folder / "notes.c3d"
     text.write_text("this is not a C3D file\n" * 40)
-    trial = generate_trial(marker_set="cmu41", motion="walk", duration_s=2.0, rate_hz=RATE_HZ,
-                           seed=2, noise_mm=0.5)
-    keep = [trial.labels.index(m) for m in ("LFWT", "RFWT", "LBWT", "RBWT", "C7")]
-    five = folder / "five.c3d"
-    write_new_c3d(five, labels=[f"*{k}" for k in range(5)], points_mm=trial.points_mm[:, keep],
-                  rate_hz=RATE_HZ)
+    five = _write_five_marker_trial(folder / "five.c3d")
     return {"good": good, "bad": [text, five], "all": [good[0], text, good[1], five]}
 
 
