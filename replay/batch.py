@@ -18,6 +18,7 @@ then raises it again.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import logging
 import os
 import signal
@@ -158,13 +159,10 @@ def _label_one(plan: BatchPlan, template: Template | None, method: str,
     model = template if template is not None else _WORKER_MODEL
     t = time.perf_counter()
     try:
-        if progress_factory is not None:
-            with progress_factory(plan) as bar:
-                report = label_file(plan.input, model_spec=model, out_path=plan.output, method=method,
-                                    report_path=plan.report, progress=bar)
-        else:
+        bar = progress_factory(plan) if progress_factory is not None else contextlib.nullcontext()
+        with bar as progress:
             report = label_file(plan.input, model_spec=model, out_path=plan.output, method=method,
-                                report_path=plan.report)
+                                report_path=plan.report, progress=progress)
     except INPUT_ERRORS as exc:
         msg = _one_line(exc)
         if plan.input not in msg:
