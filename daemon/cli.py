@@ -270,9 +270,12 @@ def _label_lines(report: dict, report_path: str | None) -> list[str]:
            if m["frames_labeled"] > 0 and m["confidence"] < 0.5]
     if low:
         lines.append(f"  low confidence: {', '.join(low)}")
+    n_dropped = report.get("n_labels_below_min_confidence", 0)
+    if n_dropped:
+        lines.append(f"  left out under {report['min_confidence']:g} confidence: {n_dropped} labels")
     n_low = sum(m.get("frames_low_confidence", 0) for m in markers)
     if n_low:
-        lines.append(f"  labels under 0.5 confidence: {n_low} of {labeled} marker-frames"
+        lines.append(f"  labels under 0.5 confidence: {n_low} of {labeled + n_dropped} marker-frames"
                      + (" (frame spans per marker in the report)" if report_path else ""))
     timings = report["timings_s"]
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in timings.items() if k != "total")
@@ -309,7 +312,8 @@ def _cmd_label(args: argparse.Namespace) -> int:
     with StageProgress(LABEL_STAGES, title=title, stream=sys.stderr,
                        enabled=args.progress) as bar:
         report = label_file(in_path, model_spec=args.model, out_path=args.output,
-                            method=args.method, report_path=args.report, progress=bar)
+                            method=args.method, report_path=args.report, progress=bar,
+                            min_confidence=args.min_confidence)
     sys.stdout.write("\n".join(_label_lines(report, args.report)) + "\n")
     return 0
 
@@ -340,7 +344,8 @@ def _cmd_label_batch(args: argparse.Namespace) -> int:
             _error(outcome.error)
         sys.stdout.flush()
 
-    outcomes = label_files(plans, model_spec=args.model, method=args.method, jobs=args.jobs,
+    outcomes = label_files(plans, model_spec=args.model, method=args.method,
+                           min_confidence=args.min_confidence, jobs=args.jobs,
                            skip_existing=args.skip_existing, on_done=done,
                            progress_factory=progress if args.jobs == 1 else None)
     failed = [o for o in outcomes if not o.ok]
@@ -567,7 +572,7 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     -------
     argparse.ArgumentParser
     """
-    from kdlabel.replay._argtypes import int_at_least  # argparse and math only
+    from kdlabel.replay._argtypes import int_at_least, unit_interval  # argparse and math only
 
     common = _common_flags(top=False)
     parser = argparse.ArgumentParser(
@@ -627,6 +632,9 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     label.add_argument("--report", metavar="REPORT.json",
                        help="also write a JSON report (confidence, segments, timings); when "
                        "labeling into a folder, the folder for one NAME.json per input")
+    label.add_argument("--min-confidence", type=unit_interval, default=0.0, metavar="C",
+                       help="leave labels under this confidence out (their points are written as "
+                       "unidentified): fewer false labels, more missed ones (default: 0, keep all)")
     label.add_argument("-j", "--jobs", type=int_at_least(1), default=1, metavar="N",
                        help="label that many files at once, in worker processes (default: 1)")
     label.add_argument("--skip-existing", action="store_true",

@@ -154,7 +154,7 @@ def _init_worker(template: Template) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _label_one(plan: BatchPlan, template: Template | None, method: str,
+def _label_one(plan: BatchPlan, template: Template | None, method: str, min_confidence: float = 0.0,
                progress_factory: Callable | None = None) -> FileOutcome:
     model = template if template is not None else _WORKER_MODEL
     t = time.perf_counter()
@@ -162,7 +162,7 @@ def _label_one(plan: BatchPlan, template: Template | None, method: str,
         bar = progress_factory(plan) if progress_factory is not None else contextlib.nullcontext()
         with bar as progress:
             report = label_file(plan.input, model_spec=model, out_path=plan.output, method=method,
-                                report_path=plan.report, progress=progress)
+                                report_path=plan.report, progress=progress, min_confidence=min_confidence)
     except INPUT_ERRORS as exc:
         msg = _one_line(exc)
         if plan.input not in msg:
@@ -181,6 +181,7 @@ def label_files(
     *,
     model_spec: str | Template,
     method: str = "local-kdtree",
+    min_confidence: float = 0.0,
     jobs: int = 1,
     skip_existing: bool = False,
     on_done: Callable[[FileOutcome], None] | None = None,
@@ -195,6 +196,8 @@ def label_files(
     model_spec : str or Template
         Built-in model name or model JSON (loaded once), or a Template.
     method : str, default "local-kdtree"
+    min_confidence : float, default 0.0
+        As :func:`~kdlabel.replay.offline.label_file`'s.
     jobs : int, default 1
         Worker processes; 1 labels in this process, in input order.
     skip_existing : bool, default False
@@ -239,7 +242,7 @@ def label_files(
     n_workers = min(jobs, len(todo))
     if n_workers <= 1:
         for k in todo:
-            outcomes[k] = _label_one(plans[k], template, method, progress_factory)
+            outcomes[k] = _label_one(plans[k], template, method, min_confidence, progress_factory)
             if on_done is not None:
                 on_done(outcomes[k])
     else:
@@ -252,7 +255,7 @@ def label_files(
             def submit():
                 while queue and len(running) < n_workers:
                     k = queue.pop()
-                    running[pool.submit(_label_one, plans[k], None, method)] = k
+                    running[pool.submit(_label_one, plans[k], None, method, min_confidence)] = k
 
             def collect(futures):
                 for fut in futures:

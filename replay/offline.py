@@ -407,6 +407,7 @@ def label_file(
     method: str = "local-kdtree",
     report_path: str | os.PathLike | None = None,
     progress: StageProgress | None = None,
+    min_confidence: float = 0.0,
 ) -> dict:
     """Label a C3D trial and write the labeled C3D file (and optionally a JSON report).
 
@@ -426,6 +427,10 @@ def label_file(
         Also write the report as JSON there.
     progress : StageProgress, optional
         Advanced through :data:`LABEL_STAGES`.
+    min_confidence : float, default 0.0
+        Labels under this confidence are not written: their samples go to
+        the unidentified points instead (fewer false labels for more
+        missed ones; see the README's Confidence paragraph).
 
     Returns
     -------
@@ -433,15 +438,18 @@ def label_file(
         JSON-ready: ``input``, ``output``, ``model``, ``method``,
         ``marker_set``, ``n_frames``, ``rate_hz``, ``markers`` (per marker:
         ``name``, ``confidence`` (mean over its labeled frames),
-        ``frames_labeled``, ``fraction_labeled``, ``frames_low_confidence``
-        (labeled under :data:`LOW_CONFIDENCE`) and ``low_confidence_spans``,
+        ``frames_labeled``, ``fraction_labeled`` (as written),
+        ``frames_below_min_confidence`` (not written),
+        ``frames_low_confidence`` (labeled under :data:`LOW_CONFIDENCE`,
+        written or not) and ``low_confidence_spans``,
         ``[first, last]`` frame indices into the file, 0 = its first frame,
         runs closer than :data:`LOW_CONFIDENCE_MERGE_S` joined: where to
         look when checking the labels),
         ``n_markers_found``, ``segments``, ``timings_s`` (read, model, the
         labeler's stages, write (with freeing ezc3d's copy of the input),
         total), ``fps`` (frames per second of
-        labeling), ``fps_end_to_end``, ``n_unidentified_points``, ``info``.
+        labeling), ``fps_end_to_end``, ``n_unidentified_points``,
+        ``min_confidence``, ``n_labels_below_min_confidence``, ``info``.
 
     Raises
     ------
@@ -459,6 +467,8 @@ def label_file(
     report_str = os.fspath(report_path) if report_path is not None else None
     if method not in METHODS:
         raise OfflineError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if not 0.0 <= min_confidence <= 1.0:
+        raise OfflineError(f"min_confidence: expected a number in [0, 1], got {min_confidence!r}")
     if os.path.exists(out_str) and os.path.exists(in_str) and os.path.samefile(in_str, out_str):
         raise OfflineError(f"{out_str}: the output would overwrite the input file")
     _check_folder(out_str, "labeled C3D file")
@@ -501,6 +511,11 @@ def label_file(
             f"{in_str}: the labeler returned an assignment of shape {assign.shape} with columns "
             f"outside 0..{trial.n_points - 1} (expected ({trial.n_frames}, {ms.n_markers}))"
         )
+    conf = np.asarray(result.confidence)
+    low = (assign >= 0) & (conf < LOW_CONFIDENCE)
+    dropped = (assign >= 0) & (conf < min_confidence)
+    if dropped.any():
+        assign = np.where(dropped, -1, assign)
     points, residuals, extra_cols = labeled_output(
         trial.raw_points, trial.residuals, assign, usable=usable
     )
@@ -521,7 +536,6 @@ def label_file(
     frames_labeled = seen.sum(axis=0)
     confidence = result.marker_confidence
     merge_gap = max(1, int(round(LOW_CONFIDENCE_MERGE_S * trial.rate_hz)))
-    low = seen & (np.asarray(result.confidence) < LOW_CONFIDENCE)
     n = trial.n_frames
     report = {
         "input": in_str,
@@ -543,12 +557,15 @@ def label_file(
                 "frames_labeled": int(frames_labeled[k]),
                 "fraction_labeled": round(float(frames_labeled[k]) / n, 4) if n else 0.0,
                 "frames_low_confidence": int(low[:, k].sum()),
+                "frames_below_min_confidence": int(dropped[:, k].sum()),
                 "low_confidence_spans": low_confidence_spans(low[:, k], merge_gap=merge_gap),
             }
             for k, name in enumerate(ms.markers)
         ],
         "n_markers_found": int((frames_labeled > 0).sum()),
         "n_labeled_marker_frames": int(seen.sum()),
+        "min_confidence": float(min_confidence),
+        "n_labels_below_min_confidence": int(dropped.sum()),
         "segments": list(result.segments),
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
         "fps": round(n / label_s, 1) if label_s > 0 else None,

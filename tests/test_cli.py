@@ -134,6 +134,8 @@ def test_no_command_and_usage_errors(capsys):
     assert code == 2 and "expected an action" in err
     code, _, err = run(capsys, "label", "x.c3d")  # -m and -o missing
     assert code == 2 and "required" in err
+    code, _, err = run(capsys, "label", "x.c3d", "-m", "cmu41", "-o", "y.c3d", "--min-confidence", "1.5")
+    assert code == 2 and "expected a number in [0, 1], got 1.5" in err
     code, _, err = run(capsys, "label", "x.c3d", "-m", "cmu41", "-o", "y.c3d", "--method", "nn")
     assert code == 2 and "invalid choice" in err
 
@@ -339,6 +341,21 @@ def test_report_lists_the_low_confidence_frames(tmp_path, monkeypatch):
     assert first["low_confidence_spans"] == [[10, 29], [60, 61]]
     assert second["frames_low_confidence"] == 0 and second["low_confidence_spans"] == []
     assert json.loads((tmp_path / "r.json").read_text())["markers"][0]["low_confidence_spans"] == [[10, 29], [60, 61]]
+
+    # --min-confidence 0.35: the labels under it are not written, their samples are unidentified.
+    report = offline.label_file(inp, model_spec="cmu41", out_path=tmp_path / "out2.c3d", min_confidence=0.35)
+    out = read_c3d(tmp_path / "out2.c3d")
+    first = report["markers"][0]
+    assert (first["frames_labeled"], first["frames_below_min_confidence"]) == (85, 15)
+    assert report["n_labels_below_min_confidence"] == 15 and report["min_confidence"] == 0.35
+    assert first["frames_low_confidence"] == 17 and first["low_confidence_spans"] == [[10, 29], [60, 61]]
+    gone = np.r_[10:20, 25:30]
+    assert np.isnan(out.raw_points[gone, 0, 0]).all()
+    np.testing.assert_array_equal(out.raw_points[60:62, 0], read_c3d(inp).raw_points[60:62, 0])
+    star = out.labels.index("*0")  # column a's unused samples: exactly the 15 dropped frames
+    np.testing.assert_array_equal(np.flatnonzero(~np.isnan(out.raw_points[:, star, 0])), gone)
+    with pytest.raises(offline.OfflineError, match="min_confidence"):
+        offline.label_file(inp, model_spec="cmu41", out_path=tmp_path / "o3.c3d", min_confidence=1.5)
 
 
 def test_label_file_keeps_analogs_and_leaves_out_model_outputs(tmp_path, monkeypatch):
