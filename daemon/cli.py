@@ -7,6 +7,7 @@
     kdlabel label IN.c3d -m MODEL -o OUT.c3d [--method ...] [--report r.json]
     kdlabel label A.c3d B.c3d ... -m MODEL -o FOLDER [--jobs N] [--skip-existing]
     kdlabel eval OUT.c3d --truth TRUTH.c3d [-m MODEL] [--json]
+    kdlabel eval OUT_FOLDER/*.c3d --truth TRUTH_FOLDER [-m MODEL] [--json]
     kdlabel demo [--seed N] [--marker-set cmu41|pig]
     kdlabel daemon ...     (kdlabel.daemon.daemon_cli)
     kdlabel replay ...     (kdlabel.replay.stream)
@@ -370,16 +371,60 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from kdlabel.replay.modelio import load_marker_set
 
         marker_set = load_marker_set(args.model)
-    result = evaluate_files(args.output, truth_path=args.truth, marker_set=marker_set,
+    if len(args.output) > 1 or os.path.isdir(args.truth):
+        return _cmd_eval_many(args, marker_set)
+    (out_path,) = args.output
+    result = evaluate_files(out_path, truth_path=args.truth, marker_set=marker_set,
                             tolerance_mm=args.tolerance_mm)
     if args.json:
         import json
 
         sys.stdout.write(json.dumps(result.to_dict(), indent=1, allow_nan=False) + "\n")
     else:
-        sys.stdout.write(f"{args.output} against {args.truth}\n")
+        sys.stdout.write(f"{out_path} against {args.truth}\n")
         sys.stdout.write(format_eval_table(result) + "\n")
     return 0
+
+
+def _cmd_eval_many(args: argparse.Namespace, marker_set) -> int:
+    """Several labeled files, each against the file of the same name in the --truth folder."""
+    from kdlabel.replay.batch import INPUT_ERRORS
+    from kdlabel.replay.evaluate import combine_results, evaluate_files, format_eval_table
+
+    if not os.path.isdir(args.truth):
+        _error(f"{args.truth}: expected a folder of truth files for several labeled files, got "
+               + ("a file" if os.path.exists(args.truth) else "nothing there"))
+        return 2
+    results, per_file, failed = [], {}, []
+    for out_path in args.output:
+        truth = os.path.join(args.truth, os.path.basename(out_path))
+        try:
+            result = evaluate_files(out_path, truth_path=truth, marker_set=marker_set,
+                                    tolerance_mm=args.tolerance_mm)
+        except INPUT_ERRORS as exc:
+            _error(exc if out_path in str(exc) or truth in str(exc) else f"{out_path}: {exc}")
+            failed.append(out_path)
+            continue
+        results.append(result)
+        per_file[out_path] = result
+        if not args.json:
+            sys.stdout.write(
+                f"{out_path}: {100 * result.correct_fraction:.2f} % correct, "
+                f"{100 * result.missed_fraction:.2f} % missed, {100 * result.false_fraction:.2f} % false, "
+                f"{result.n_fully_correct_frames} of {result.n_frames} frames fully correct\n")
+    if results:
+        total = combine_results(results, info={"files": list(per_file), "truth": args.truth})
+        if args.json:
+            import json
+
+            doc = {"files": {k: r.to_dict() for k, r in per_file.items()}, "total": total.to_dict(),
+                   "failed": failed}
+            sys.stdout.write(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+        else:
+            sys.stdout.write(f"\n{len(results)} files against {args.truth}"
+                             + (f" ({len(failed)} could not be scored)" if failed else "") + "\n")
+            sys.stdout.write(format_eval_table(total) + "\n")
+    return 2 if failed else 0
 
 
 # --------------------------------------------------------------------------
@@ -649,8 +694,11 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
         "eval", parents=[common], help="score a labeled C3D file against ground truth",
         description="Compare a labeled C3D file with a ground-truth labeled file: per marker "
         "and overall correct, missed and false marker-frames, and fully-correct frames.")
-    ev.add_argument("output", metavar="OUT.c3d", help="labeled file to score")
-    ev.add_argument("--truth", required=True, metavar="TRUTH.c3d", help="ground-truth file")
+    ev.add_argument("output", metavar="OUT.c3d", nargs="+",
+                    help="labeled file(s) to score; several are scored against the files of the "
+                    "same names in the --truth folder, and summed")
+    ev.add_argument("--truth", required=True, metavar="TRUTH.c3d",
+                    help="ground-truth file, or a folder of them (matched by file name)")
     ev.add_argument("-m", "--model", metavar="MODEL",
                     help="match names through this model's marker set (built-in name, model "
                     "JSON or marker-set TOML): case, prefixes and aliases ignored")

@@ -35,6 +35,7 @@ __all__ = [
     "DEFAULT_TOLERANCE_MM",
     "EvalResult",
     "EvaluationError",
+    "combine_results",
     "compare_labels",
     "evaluate_files",
     "format_eval_table",
@@ -159,6 +160,39 @@ class EvalResult:
             },
             "info": self.info,
         }
+
+
+def combine_results(results, *, info: dict | None = None) -> EvalResult:
+    """One result over several files: counts summed per marker (markers in order of first
+    appearance), frames concatenated.
+
+    Raises
+    ------
+    EvaluationError
+        With no results, or results scored at different tolerances.
+    """
+    results = list(results)
+    if not results:
+        raise EvaluationError("combine_results: expected at least one result, got none")
+    tols = {float(r.tolerance_mm) for r in results}
+    if len(tols) > 1:
+        raise EvaluationError(f"combine_results: expected one tolerance, got {sorted(tols)}")
+    markers: list[str] = []
+    for r in results:
+        markers += [m for m in r.markers if m not in markers]
+    index = {m: k for k, m in enumerate(markers)}
+    counts = {name: np.zeros(len(markers), dtype=np.int64)
+              for name in ("n_truth", "n_correct", "n_missed", "n_false")}
+    for r in results:
+        at = np.array([index[m] for m in r.markers], dtype=np.int64)
+        for name, total in counts.items():
+            np.add.at(total, at, np.asarray(getattr(r, name), dtype=np.int64))
+    return EvalResult(
+        markers=tuple(markers), **counts,
+        frame_fully_correct=np.concatenate([r.frame_fully_correct for r in results]),
+        frame_has_truth=np.concatenate([r.frame_has_truth for r in results]),
+        tolerance_mm=tols.pop(), info=dict(info or {}),
+    )
 
 
 def compare_labels(

@@ -218,6 +218,36 @@ def test_eval_scores_the_labels_against_the_truth(labeled, synthetic, capsys):
     assert "overall" in out and "fully-correct frames" in out
 
 
+def test_eval_several_files_against_a_truth_folder(labeled, synthetic, capsys, tmp_path):
+    import shutil
+
+    (tmp_path / "out").mkdir()
+    (tmp_path / "truth").mkdir()
+    for name in ("a.c3d", "b.c3d", "c.c3d"):
+        shutil.copyfile(labeled["out"], tmp_path / "out" / name)
+    for name in ("a.c3d", "b.c3d"):  # no truth for c.c3d
+        shutil.copyfile(synthetic["truth"], tmp_path / "truth" / name)
+    outs = [str(tmp_path / "out" / n) for n in ("a.c3d", "b.c3d", "c.c3d")]
+    code, out, _ = run(capsys, "eval", str(labeled["out"]), "--truth", str(synthetic["truth"]), "-m", "cmu41",
+                       "--json")
+    one = json.loads(out)["overall"]
+    code, out, err = run(capsys, "eval", *outs, "--truth", str(tmp_path / "truth"), "-m", "cmu41", "--json")
+    assert code == 2  # c.c3d could not be scored
+    assert_one_line_error(err, "c.c3d")
+    doc = json.loads(out)
+    assert list(doc["files"]) == outs[:2] and doc["failed"] == outs[2:]
+    total = doc["total"]["overall"]
+    for key in ("truth", "correct", "missed", "false", "fully_correct_frames"):
+        assert total[key] == 2 * one[key], key
+    assert doc["total"]["n_frames"] == 2 * doc["files"][outs[0]]["n_frames"]
+    code, out, err = run(capsys, "eval", *outs[:2], "--truth", str(tmp_path / "truth"))
+    assert code == 0 and err == ""
+    assert "2 files against" in out and f"{outs[0]}: " in out and "fully-correct frames" in out
+    code, _, err = run(capsys, "eval", *outs[:2], "--truth", str(synthetic["truth"]))
+    assert code == 2
+    assert_one_line_error(err, "expected a folder of truth files")
+
+
 def test_label_progress_bar(capsys, synthetic, tmp_path, monkeypatch):
     n_frames = read_c3d(synthetic["unlabeled"]).n_frames
     _stub_labeler(monkeypatch, lambda pts: np.full((n_frames, 41), -1))

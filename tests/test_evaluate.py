@@ -177,3 +177,27 @@ def test_evaluate_files_errors(tmp_path):
         evaluate_files(tmp_path / "a.c3d", truth_path=tmp_path / "d.c3d")
     with pytest.raises(EvaluationError, match="no labeled marker"):
         evaluate_files(tmp_path / "e.c3d", truth_path=tmp_path / "a.c3d")
+
+
+def test_combine_results_sums_per_marker_over_files():
+    from kdlabel.replay.evaluate import EvalResult, EvaluationError, combine_results
+
+    def result(markers, truth, correct, frames_ok, tol=0.5):
+        n = np.asarray(truth)
+        c = np.asarray(correct)
+        return EvalResult(markers=tuple(markers), n_truth=n, n_correct=c, n_missed=n - c,
+                          n_false=np.zeros_like(n), frame_fully_correct=np.asarray(frames_ok, bool),
+                          frame_has_truth=np.ones(len(frames_ok), bool), tolerance_mm=tol)
+
+    a = result(["A", "B"], [10, 10], [10, 5], [True, False])
+    b = result(["B", "C"], [4, 6], [4, 0], [True, True, False])
+    total = combine_results([a, b], info={"files": ["a", "b"]})
+    assert total.markers == ("A", "B", "C")
+    np.testing.assert_array_equal(total.n_truth, [10, 14, 6])
+    np.testing.assert_array_equal(total.n_correct, [10, 9, 0])
+    assert (total.n_frames, total.n_fully_correct_frames) == (5, 3)
+    assert total.correct_fraction == 19 / 30 and total.info == {"files": ["a", "b"]}
+    with pytest.raises(EvaluationError, match="one tolerance"):
+        combine_results([a, result(["A"], [1], [1], [True], tol=1.0)])
+    with pytest.raises(EvaluationError, match="at least one"):
+        combine_results([])
