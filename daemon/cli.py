@@ -252,6 +252,14 @@ def _cmd_model_show(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------
 
 
+#: ``kdlabel label`` asks whether the model fits the trial when more than this share of its
+#: labels are under 0.5 confidence (trials of the model's marker set: 1.4-5.5 %; of another
+#: set, 14-53 %, measured on the shared files), or more than this share of the model's
+#: markers are never labeled.
+_UNSURE_SHARE = 0.15
+_NEVER_SHARE = 0.25
+
+
 def _label_lines(report: dict, report_path: str | None) -> list[str]:
     """The summary of one labeled file, as ``kdlabel label`` prints it."""
     markers = report["markers"]
@@ -278,6 +286,10 @@ def _label_lines(report: dict, report_path: str | None) -> list[str]:
     if n_low:
         lines.append(f"  labels under 0.5 confidence: {n_low} of {labeled + n_dropped} marker-frames"
                      + (" (frame spans per marker in the report)" if report_path else ""))
+    unsure = n_low > _UNSURE_SHARE * (labeled + n_dropped)
+    if unsure or len(never) > _NEVER_SHARE * n_markers:
+        lines.append(f"  check: {'many labels are unsure' if unsure else 'many markers were not found'}"
+                     f"; is {report['model']} this trial's marker set?")
     timings = report["timings_s"]
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in timings.items() if k != "total")
     fps = report["fps"]

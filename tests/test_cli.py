@@ -388,6 +388,25 @@ def test_report_lists_the_low_confidence_frames(tmp_path, monkeypatch):
         offline.label_file(inp, model_spec="cmu41", out_path=tmp_path / "o3.c3d", min_confidence=1.5)
 
 
+def test_label_summary_asks_whether_the_model_fits():
+    def report(n_low, never):
+        markers = [{"name": f"M{k}", "confidence": 0.9, "frames_labeled": 0 if k < never else 100,
+                    "frames_low_confidence": n_low if k == never else 0} for k in range(20)]
+        return {"output": "o.c3d", "markers": markers, "n_frames": 100, "marker_set": "cmu41",
+                "model": "cmu41", "n_markers_found": 20 - never, "n_unidentified_points": 0,
+                "n_labeled_marker_frames": 100 * (20 - never), "timings_s": {"total": 1.0}, "fps": None}
+
+    def check(lines):
+        return [line for line in lines if line.startswith("  check:")]
+
+    assert check(cli._label_lines(report(n_low=100, never=0), None)) == []      # 5 % unsure
+    assert check(cli._label_lines(report(n_low=400, never=0), None)) == [
+        "  check: many labels are unsure; is cmu41 this trial's marker set?"]  # 20 %
+    assert check(cli._label_lines(report(n_low=0, never=4), None)) == []        # 4 of 20 never
+    assert check(cli._label_lines(report(n_low=0, never=6), None)) == [
+        "  check: many markers were not found; is cmu41 this trial's marker set?"]
+
+
 def test_label_file_keeps_analogs_and_leaves_out_model_outputs(tmp_path, monkeypatch):
     src = shared_path("pig_BELT_C_motion.c3d")
     inp = read_c3d(src)
