@@ -143,7 +143,7 @@ def test_recorded_real_trial_builtin_template(marker_set, template_source, trial
 # Real trials with one marker removed entirely (template from another subject, fragmented).
 # Measured over 10 markers x 4 CMU trials: no false label in 34 of the 40 cases (11 before the
 # elimination and second-pass changes below); over all 41 markers x 4 trials (fragmentation
-# seed 1): 141 of the 164 (137 before MatchOptions.branch_pattern); see README, Limitations.
+# seed 1): 142 of the 164 (137 before MatchOptions.branch_pattern); see docs/limitations.md.
 ABSENT_CASES = [
     ("cmu_07_01.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
     ("cmu_07_12.c3d", "RBWT"),           # 97.5 % / 2.5 % before: RBWT on T10
