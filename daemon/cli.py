@@ -313,7 +313,12 @@ def _cmd_label(args: argparse.Namespace) -> int:
     from kdlabel.replay.offline import LABEL_STAGES, label_file
     from kdlabel.replay.progress import StageProgress
 
-    if _is_batch(args):
+    from kdlabel.replay.batch import expand_inputs
+
+    inputs = expand_inputs(args.input)
+    batch = _is_batch(args) or inputs != list(args.input)  # a folder or a pattern given
+    args.input = inputs
+    if batch:
         return _cmd_label_batch(args)
     if args.jobs != 1:
         logger.info("--jobs %d: one input, labeled in this process", args.jobs)
@@ -383,7 +388,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from kdlabel.replay.modelio import load_marker_set
 
         marker_set = load_marker_set(args.model)
-    if len(args.output) > 1 or os.path.isdir(args.truth):
+    from kdlabel.replay.batch import expand_inputs
+
+    outputs = expand_inputs(args.output)
+    many = len(outputs) > 1 or outputs != list(args.output) or os.path.isdir(args.truth)
+    args.output = outputs
+    if many:
         return _cmd_eval_many(args, marker_set)
     (out_path,) = args.output
     result = evaluate_files(out_path, truth_path=args.truth, marker_set=marker_set,
@@ -675,8 +685,9 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
         "file with one point per model marker, then the unidentified points *0, *1, ...; "
         "frames, rate, units and analogs as in the input.")
     label.add_argument("input", metavar="IN.c3d", nargs="+",
-                       help="trial(s) to label; several go into the folder -o names, each under "
-                       "its own file name")
+                       help="trial(s) to label, or folders of them (their *.c3d), or patterns "
+                       "such as 'session/*.c3d'; several go into the folder -o names, each "
+                       "under its own file name")
     label.add_argument("-m", "--model", required=True, metavar="MODEL",
                        help="built-in model (cmu41, pig) or model JSON from 'model build'")
     label.add_argument("-o", "--output", required=True, metavar="OUT.c3d",
@@ -707,8 +718,8 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
         description="Compare a labeled C3D file with a ground-truth labeled file: per marker "
         "and overall correct, missed and false marker-frames, and fully-correct frames.")
     ev.add_argument("output", metavar="OUT.c3d", nargs="+",
-                    help="labeled file(s) to score; several are scored against the files of the "
-                    "same names in the --truth folder, and summed")
+                    help="labeled file(s) to score, or folders of them; several are scored "
+                    "against the files of the same names in the --truth folder, and summed")
     ev.add_argument("--truth", required=True, metavar="TRUTH.c3d",
                     help="ground-truth file, or a folder of them (matched by file name)")
     ev.add_argument("-m", "--model", metavar="MODEL",

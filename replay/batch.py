@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
+import glob
 import logging
 import os
 import signal
@@ -32,9 +33,10 @@ from kdlabel.engine.template import Template, TemplateError
 
 from .c3dio import C3DError
 from .modelio import ModelError, load_model
-from .offline import OfflineError, label_file
+from . import offline
+from .offline import OfflineError
 
-__all__ = ["BatchPlan", "FileOutcome", "INPUT_ERRORS", "label_files", "plan_batch"]
+__all__ = ["BatchPlan", "FileOutcome", "INPUT_ERRORS", "expand_inputs", "label_files", "plan_batch"]
 
 logger = logging.getLogger(__name__)
 
@@ -88,6 +90,35 @@ class FileOutcome:
 
 def _one_line(text: object) -> str:
     return " ".join(str(text).split()) or "no message"
+
+
+def expand_inputs(paths: Sequence[str | os.PathLike]) -> list[str]:
+    """The C3D files that *paths* name: a folder stands for the ``.c3d`` files in it (any
+    case, not recursive, sorted), a pattern with ``*``, ``?`` or ``[`` that names no file for
+    the files it matches (sorted; a shell that does not expand patterns, as on Windows, passes
+    them on as they are); any other path for itself.
+
+    Raises
+    ------
+    OfflineError
+        A folder without ``.c3d`` files, or a pattern that matches nothing.
+    """
+    out: list[str] = []
+    for p in map(os.fspath, paths):
+        if os.path.isdir(p):
+            found = sorted(os.path.join(p, n) for n in os.listdir(p)
+                           if n.lower().endswith(".c3d") and os.path.isfile(os.path.join(p, n)))
+            if not found:
+                raise OfflineError(f"{p}: expected C3D files in the folder, found no *.c3d")
+            out += found
+        elif any(c in p for c in "*?[") and not os.path.exists(p):
+            found = sorted(f for f in glob.glob(p) if os.path.isfile(f))
+            if not found:
+                raise OfflineError(f"{p}: no file matches the pattern")
+            out += found
+        else:
+            out.append(p)
+    return out
 
 
 def plan_batch(
@@ -161,7 +192,7 @@ def _label_one(plan: BatchPlan, template: Template | None, method: str, min_conf
     try:
         bar = progress_factory(plan) if progress_factory is not None else contextlib.nullcontext()
         with bar as progress:
-            report = label_file(plan.input, model_spec=model, out_path=plan.output, method=method,
+            report = offline.label_file(plan.input, model_spec=model, out_path=plan.output, method=method,
                                 report_path=plan.report, progress=progress, min_confidence=min_confidence)
     except INPUT_ERRORS as exc:
         msg = _one_line(exc)

@@ -698,16 +698,42 @@ def test_label_several_files_interrupted(synthetic, tmp_path):
     assert {os.path.basename(o.input) for o in seen} == {"t0.c3d", "t1.c3d"}
 
 
+def test_inputs_from_folders_and_patterns(capsys, archive, synthetic, tmp_path):
+    from kdlabel.replay.batch import expand_inputs
+    from kdlabel.replay.offline import OfflineError
+
+    folder = tmp_path / "session"
+    (folder / "sub").mkdir(parents=True)
+    for name in ("b.c3d", "A.C3D", "notes.txt", "sub/c.c3d"):
+        (folder / name).write_bytes(b"")
+    assert expand_inputs([folder]) == [str(folder / "A.C3D"), str(folder / "b.c3d")]
+    assert expand_inputs([str(folder / "*.c3d")]) == [str(folder / "b.c3d")]  # the pattern's own case
+    assert expand_inputs(["missing.c3d"]) == ["missing.c3d"]  # reported when read
+    with pytest.raises(OfflineError, match="no file matches"):
+        expand_inputs([str(folder / "z*.c3d")])
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(OfflineError, match="found no"):
+        expand_inputs([empty])
+    # A folder on the command line: every trial in it, labeled into the output folder.
+    good = tmp_path / "good"
+    good.mkdir()
+    for p in archive["good"]:
+        (good / p.name).write_bytes(p.read_bytes())
+    code, out, _ = run(capsys, "label", str(good), "-m", "cmu41", "-o", str(tmp_path / "out"))
+    assert code == 0 and "labeled 2 of 2 files" in out
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == ["walk_a.c3d", "walk_b.c3d"]
+
+
 def test_label_several_files_internal_error_in_one(capsys, archive, monkeypatch, tmp_path):
     real = offline.label_file
-    from kdlabel.replay import batch
 
     def flaky(in_path, **kwargs):
         if str(in_path).endswith("walk_a.c3d"):
             raise RuntimeError("something broke")
         return real(in_path, **kwargs)
 
-    monkeypatch.setattr(batch, "label_file", flaky)
+    monkeypatch.setattr(offline, "label_file", flaky)
     out_dir = tmp_path / "labeled"
     code, out, err = run(capsys, "label", *map(str, archive["good"]), "-m", "cmu41", "-o", str(out_dir))
     assert code == 1
