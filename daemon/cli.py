@@ -374,7 +374,16 @@ def _cmd_label_batch(args: argparse.Namespace) -> int:
         text += f", {skipped} skipped"
     if failed:
         text += f", {len(failed)} failed ({', '.join(os.path.basename(o.input) for o in failed)})"
-    sys.stdout.write(f"{text} in {time.perf_counter() - t0:.1f} s\n")
+    text += f" in {time.perf_counter() - t0:.1f} s"
+    if args.report:
+        from kdlabel.replay.batch import SUMMARY_NAME, batch_summary
+        from kdlabel.replay.modelio import write_json_atomic
+
+        summary = os.path.join(args.report, SUMMARY_NAME)
+        write_json_atomic(summary, batch_summary(outcomes, plans, model=args.model, method=args.method,
+                                                 min_confidence=args.min_confidence), what="run summary")
+        text += f"; summary: {summary}"
+    sys.stdout.write(text + "\n")
     if any(o.internal for o in failed):
         return 1
     return 2 if failed else 0

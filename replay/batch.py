@@ -2,7 +2,8 @@
 
 ``kdlabel label A.c3d B.c3d ... -m MODEL -o OUT_FOLDER`` labels every input
 with one model, loaded once, and writes ``OUT_FOLDER/<input file name>``
-(and, with ``--report FOLDER``, ``FOLDER/<input stem>.json``). One file that
+(and, with ``--report FOLDER``, ``FOLDER/<input stem>.json``, and the run's
+summary ``FOLDER/_kdlabel_batch.json``: :func:`batch_summary`). One file that
 cannot be labeled (unreadable, truncated, lacking most markers) is reported
 in one line and does not stop the others. Outputs are written atomically
 (a temporary file renamed into place), so a run that is interrupted leaves
@@ -36,7 +37,8 @@ from .modelio import ModelError, load_model
 from . import offline
 from .offline import OfflineError
 
-__all__ = ["BatchPlan", "FileOutcome", "INPUT_ERRORS", "expand_inputs", "label_files", "plan_batch"]
+__all__ = ["BatchPlan", "FileOutcome", "INPUT_ERRORS", "SUMMARY_NAME", "batch_summary", "expand_inputs",
+           "label_files", "plan_batch"]
 
 logger = logging.getLogger(__name__)
 
@@ -169,8 +171,43 @@ def plan_batch(
         report = None
         if rep_dir is not None:
             report = os.path.join(rep_dir, os.path.splitext(name)[0] + ".json")
+            if os.path.basename(report) == SUMMARY_NAME:
+                raise OfflineError(f"{p}: its report would overwrite the run's summary "
+                                   f"{SUMMARY_NAME} (rename the file)")
         plans.append(BatchPlan(input=p, output=out, report=report))
     return plans
+
+
+#: File name of the run's summary in the report folder (see :func:`batch_summary`).
+SUMMARY_NAME = "_kdlabel_batch.json"
+
+
+def batch_summary(outcomes: Sequence[FileOutcome], plans: Sequence[BatchPlan], *, model: str,
+                  method: str, min_confidence: float = 0.0) -> dict:
+    """JSON-ready summary of a run: one entry per input (status ``labeled``, ``skipped`` or
+    ``failed``, the error, seconds, and for a labeled file its frames, markers found,
+    share of marker-frames labeled and share of labels under 0.5 confidence), then counts."""
+    files = []
+    for o, plan in zip(outcomes, plans):
+        entry = {"input": o.input, "output": o.output, "report": plan.report,
+                 "status": "skipped" if o.skipped else "labeled" if o.ok else "failed",
+                 "seconds": round(o.seconds, 3)}
+        if o.error is not None:
+            entry |= {"error": o.error, "internal": o.internal}
+        if o.report is not None:
+            r = o.report
+            n_markers = len(r["markers"])
+            cells = r["n_frames"] * n_markers
+            labeled = r["n_labeled_marker_frames"]
+            low = sum(m["frames_low_confidence"] for m in r["markers"])
+            entry |= {"n_frames": r["n_frames"], "n_markers_found": r["n_markers_found"],
+                      "n_markers": n_markers,
+                      "fraction_labeled": round(labeled / cells, 4) if cells else 0.0,
+                      "fraction_low_confidence": round(low / max(labeled + r["n_labels_below_min_confidence"], 1), 4)}
+        files.append(entry)
+    counts = {status: sum(f["status"] == status for f in files) for status in ("labeled", "skipped", "failed")}
+    return {"model": model, "method": method, "min_confidence": float(min_confidence),
+            "n_files": len(files), **{f"n_{k}": v for k, v in counts.items()}, "files": files}
 
 
 # One model per worker process, set by _init_worker.

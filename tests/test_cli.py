@@ -629,6 +629,16 @@ def test_label_several_files_into_a_folder(capsys, archive, labeled, tmp_path, j
         report = json.loads((rep_dir / f"{good.stem}.json").read_text())
         assert (report["input"], report["output"]) == (str(good), str(out_dir / good.name))
         assert f"{out_dir / good.name}: 41 of 41 cmu41 markers labeled" in out
+    # The run's summary, for pipelines: one entry per input, in input order.
+    summary = json.loads((rep_dir / "_kdlabel_batch.json").read_text())
+    assert (summary["n_files"], summary["n_labeled"], summary["n_failed"], summary["n_skipped"]) == (4, 2, 2, 0)
+    assert [f["input"] for f in summary["files"]] == list(map(str, archive["all"]))
+    assert [f["status"] for f in summary["files"]] == ["labeled", "failed", "labeled", "failed"]
+    assert str(archive["bad"][0]) in summary["files"][1]["error"] and not summary["files"][1]["internal"]
+    good_entry = summary["files"][0]
+    assert good_entry["n_markers_found"] == 41 and 0.9 < good_entry["fraction_labeled"] <= 1.0
+    assert 0.0 <= good_entry["fraction_low_confidence"] < 0.15
+    assert out.strip().splitlines()[-1].endswith(f"; summary: {rep_dir / '_kdlabel_batch.json'}")
 
 
 def test_label_skip_existing_resumes_a_run(capsys, archive, tmp_path):
@@ -660,6 +670,12 @@ def test_label_several_files_plan_errors(capsys, archive, synthetic, tmp_path):
     code, _, err = run(capsys, "label", a, a, "-m", "cmu41", "-o", str(tmp_path / "o"))
     assert code == 2
     assert_one_line_error(err, "given twice")
+    clash = tmp_path / "_kdlabel_batch.c3d"
+    clash.write_bytes(archive["good"][0].read_bytes())
+    code, _, err = run(capsys, "label", a, str(clash), "-m", "cmu41", "-o", str(tmp_path / "o"),
+                       "--report", str(tmp_path / "r"))
+    assert code == 2
+    assert_one_line_error(err, "would overwrite the run's summary")
     afile = tmp_path / "afile"
     afile.write_text("x")
     code, _, err = run(capsys, "label", a, b, "-m", "cmu41", "-o", str(afile))
