@@ -189,9 +189,10 @@ def batch_summary(outcomes: Sequence[FileOutcome], plans: Sequence[BatchPlan], *
     share of marker-frames labeled and share of labels under 0.5 confidence), then counts."""
     files = []
     for o, plan in zip(outcomes, plans):
-        entry = {"input": o.input, "output": o.output, "report": plan.report,
-                 "status": "skipped" if o.skipped else "labeled" if o.ok else "failed",
-                 "seconds": round(o.seconds, 3)}
+        status = "skipped" if o.skipped else "labeled" if o.ok else "failed"
+        written = plan.report is not None and (status == "labeled" or os.path.exists(plan.report))
+        entry = {"input": o.input, "output": o.output, "report": plan.report if written else None,
+                 "status": status, "seconds": round(o.seconds, 3)}
         if o.error is not None:
             entry |= {"error": o.error, "internal": o.internal}
         if o.report is not None:

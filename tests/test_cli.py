@@ -635,6 +635,7 @@ def test_label_several_files_into_a_folder(capsys, archive, labeled, tmp_path, j
     assert [f["input"] for f in summary["files"]] == list(map(str, archive["all"]))
     assert [f["status"] for f in summary["files"]] == ["labeled", "failed", "labeled", "failed"]
     assert str(archive["bad"][0]) in summary["files"][1]["error"] and not summary["files"][1]["internal"]
+    assert summary["files"][1]["report"] is None and summary["files"][0]["report"] == str(rep_dir / "walk_a.json")
     good_entry = summary["files"][0]
     assert good_entry["n_markers_found"] == 41 and 0.9 < good_entry["fraction_labeled"] <= 1.0
     assert 0.0 <= good_entry["fraction_low_confidence"] < 0.15
