@@ -310,10 +310,9 @@ def _is_batch(args: argparse.Namespace) -> bool:
 
 
 def _cmd_label(args: argparse.Namespace) -> int:
+    from kdlabel.replay.batch import expand_inputs
     from kdlabel.replay.offline import LABEL_STAGES, label_file
     from kdlabel.replay.progress import StageProgress
-
-    from kdlabel.replay.batch import expand_inputs
 
     inputs = expand_inputs(args.input)
     batch = _is_batch(args) or inputs != list(args.input)  # a folder or a pattern given
@@ -390,6 +389,7 @@ def _cmd_label_batch(args: argparse.Namespace) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from kdlabel.replay.batch import expand_inputs
     from kdlabel.replay.evaluate import evaluate_files, format_eval_table
 
     marker_set = None
@@ -397,8 +397,6 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         from kdlabel.replay.modelio import load_marker_set
 
         marker_set = load_marker_set(args.model)
-    from kdlabel.replay.batch import expand_inputs
-
     outputs = expand_inputs(args.output)
     many = len(outputs) > 1 or outputs != list(args.output) or os.path.isdir(args.truth)
     args.output = outputs
