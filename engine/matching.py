@@ -1820,7 +1820,7 @@ def _decision_confidence(best, state, reached, every):
     alts = [(dict(k), v - total if exact else max(v - total, own - chosen.score))
             for k, (v, exact, own) in reached.items() if k != key]
     alts += [(r.tracks, r.score - chosen.score) for r in every
-             if frozenset(r.tracks.items()) != key and frozenset(r.tracks.items()) not in reached]
+             if (k := frozenset(r.tracks.items())) != key and k not in reached]
     margin = min((m for _, m in alts), default=np.inf)
     if not np.isfinite(margin) and np.isfinite(chosen.margin):
         margin = chosen.margin

@@ -32,7 +32,7 @@ from kdlabel.engine.labeler import LabelingError
 from kdlabel.engine.markersets import MarkerSetError
 from kdlabel.engine.template import Template, TemplateError
 
-from .c3dio import C3DError
+from .c3dio import C3DError, _one_line
 from .modelio import ModelError, load_model
 from . import offline
 from .offline import OfflineError
@@ -88,10 +88,6 @@ class FileOutcome:
     @property
     def ok(self) -> bool:
         return self.error is None
-
-
-def _one_line(text: object) -> str:
-    return " ".join(str(text).split()) or "no message"
 
 
 def expand_inputs(paths: Sequence[str | os.PathLike]) -> list[str]:
@@ -230,8 +226,9 @@ def _label_one(plan: BatchPlan, template: Template | None, method: str, min_conf
     try:
         bar = progress_factory(plan) if progress_factory is not None else contextlib.nullcontext()
         with bar as progress:
-            report = offline.label_file(plan.input, model_spec=model, out_path=plan.output, method=method,
-                                report_path=plan.report, progress=progress, min_confidence=min_confidence)
+            report = offline.label_file(plan.input, model_spec=model, out_path=plan.output,
+                                        method=method, report_path=plan.report, progress=progress,
+                                        min_confidence=min_confidence)
     except INPUT_ERRORS as exc:
         msg = _one_line(exc)
         if plan.input not in msg:
