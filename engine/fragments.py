@@ -594,7 +594,7 @@ def _screen_equal_distances(q, seen, items, strict_mm):
 
 @quiet_nan
 def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_count: int = 20,
-                    max_samples: int = 150, body_radius_mm: float = 1500.0,
+                    max_samples: int = 150, body_radius_mm: float = 1500.0, body_min_points: int = 8,
                     exact_pairs: bool = True) -> np.ndarray:
     """Flag tracks that are not measured markers.
 
@@ -618,7 +618,10 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     - **non-positions** stored as points (angles, forces, moments, powers)
       sit away from the body: a track farther than *body_radius_mm* from the
       body's centre (the per-frame median of all tracks) in most of its
-      frames is flagged.
+      frames is flagged, unless it has a body of its own there: at least
+      *body_min_points* other points within two thirds of *body_radius_mm*
+      (a second subject in the capture volume, off to one side of the
+      median of all points).
 
     Parameters
     ----------
@@ -628,6 +631,7 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     max_samples : int
         Frames used (evenly spaced over the frames with data).
     body_radius_mm : float
+    body_min_points : int
     exact_pairs : bool, default=True
         Apply the rules that rest on a pair's exactness alone (the group rule and the
         lone exact pairs). False keeps the points far from the body and the axis ends:
@@ -656,6 +660,14 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         dist_c = np.linalg.norm(q - centre, axis=-1)
         far = dist_c > body_radius_mm
         frac_far = np.where(seen.sum(0) > 0, (far & seen).sum(0) / np.maximum(seen.sum(0), 1), 0.0)
+    for j in np.flatnonzero(frac_far > 0.5):
+        # A second subject in the capture volume is far from the median of all points too,
+        # but has a body of points around it; a non-position, a prop's or a lab object's
+        # marker has few.
+        fr = np.flatnonzero(far[:, j] & seen[:, j])
+        with np.errstate(invalid="ignore"):
+            n_near = (np.linalg.norm(q[fr] - q[fr, j][:, None], axis=-1) < body_radius_mm / 1.5).sum(1) - 1
+        frac_far[j] = np.count_nonzero(n_near < body_min_points) / max(int(seen[:, j].sum()), 1)
     flagged |= frac_far > 0.5
     st = DistanceStats(n).update(q)
     sd = st.std(min_count=min(min_count, max(2, rows.size // 2)))

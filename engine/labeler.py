@@ -39,8 +39,8 @@ from .stats import distance_std
 from .subject import SubjectModel
 from .template import Template, vertical_axis
 
-__all__ = ["LabelingError", "LabelOptions", "LabelResult", "label_trial", "METHODS", "Calibration",
-           "calibrate", "computed_columns"]
+__all__ = ["LabelingError", "LabelOptions", "LabelResult", "label_trial", "label_subjects", "METHODS",
+           "Calibration", "calibrate", "computed_columns"]
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +95,18 @@ class LabelOptions:
     min_fraction : float
         Fewest fraction of the marker set that must be found, else
         :class:`LabelingError`.
+    object_std_mm, object_reach_mm : float
+        Calibration tracks that keep their distance within this std and stay
+        within this reach of each other are on one body; when the window holds
+        several such bodies of at least *min_fraction* of the marker set each
+        (two subjects, apart and moving on their own), the template is matched
+        on each and labels the one it fits best.
+    body_scale_weight : float
+        Choosing among those bodies with a template built from a subject's own
+        trial (not a built-in generic one), a body matched at scale s costs
+        ``body_scale_weight * (ln(s) / 0.1) ** 2`` more: the subject's own
+        template fits its own body near scale 1 (0.93-1.08 measured on
+        synthetic subjects 1.6 and 1.9 m tall) and the other's at 0.78 or 1.27.
     max_iter : int
         Rounds of fragment assignment.
     model_frames : int
@@ -141,6 +153,9 @@ class LabelOptions:
     partner_std_mm: float = 20.0
     min_partners: int = 2
     min_fraction: float = 0.3
+    object_std_mm: float = 100.0
+    object_reach_mm: float = 600.0
+    body_scale_weight: float = 20.0
     max_iter: int = 4
     model_frames: int = 200
     assign_fragments: bool = True
@@ -553,15 +568,37 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
         raise LabelingError(f"calibration window frames {w0}-{w1}: only {ids.size} tracks are present "
                             f"long enough (need at least 3)")
     timings["calibration"] = time.perf_counter() - t
-    t = time.perf_counter()
-    clusters = hierarchical_rigid_clusters(std, rigid_tol_mm=o.rigid_tol_mm)
-    timings["clustering"] = time.perf_counter() - t
-    t = time.perf_counter()
-    present_w = ~np.isnan(win[..., 0])
-    rows = _sample_frames(present_w, o.n_samples)
-    match = match_articulated(template, win[rows], std, mean, options=o.match, cluster_labels=clusters.labels,
-                              coverage=present_w.mean(axis=0))
-    timings["matching"] = time.perf_counter() - t
+    objects = _objects(std, mean, o)
+    need = max(3, int(np.ceil(o.min_fraction * template.present.sum())))
+    sizes = np.bincount(objects)
+    big = np.flatnonzero(sizes >= need)
+    if big.size >= 2:
+        # Several bodies that move independently and stay apart (subjects, or large props),
+        # each with enough tracks to be the template's subject: matched one by one, the one the
+        # template fits best is the subject (its score counts the markers it leaves out).
+        log.info("calibration window frames %d-%d: %d independently moving bodies of %s tracks; the "
+                 "template is matched on each", w0, w1, big.size, ", ".join(str(sizes[b]) for b in big))
+        # A template of the subject's own (not a built-in generic one) also says how big the
+        # subject is: another person's body fits it only at another scale (a walk can score worse
+        # than a range of motion of someone a fifth smaller, at scale 0.78).
+        own_size = not template.source.startswith("builtin:")
+        best = None
+        for b in big:
+            sub = np.flatnonzero(objects == b)
+            got = _cluster_and_match(template, win[:, sub], std[np.ix_(sub, sub)], mean[np.ix_(sub, sub)], o,
+                                     timings)
+            cost = got[1].score
+            if own_size:
+                cost += o.body_scale_weight * (np.log(max(got[1].scale, 1e-6)) / 0.1) ** 2
+            log.debug("body of %d tracks: score %.2f at scale %.3f, cost %.2f", sub.size, got[1].score,
+                      got[1].scale, cost)
+            if best is None or cost < best[0]:
+                best = (cost, sub) + got
+        _, sub, clusters, match = best
+        ids, win = ids[sub], win[:, sub]
+        head_of = {j: h for j, h in head_of.items() if h in set(ids.tolist())}
+    else:
+        clusters, match = _cluster_and_match(template, win, std, mean, o, timings)
     tm = np.full(n_tracks, -1)
     tc = np.zeros(n_tracks)
     tm[ids] = match.track_marker
@@ -572,6 +609,43 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
         _late_tracks(track_pts, tm, tc, template, match.scale, o)
     return Calibration(window=(w0, w1), track_ids=ids, clusters=clusters.labels, part=clusters.part,
                        match=match, track_marker=tm, track_confidence=tc)
+
+
+def _objects(std, mean, o: LabelOptions) -> np.ndarray:
+    """(n,) int: the independently moving body each calibration track belongs to.
+
+    Two tracks are on one body when they keep their distance within
+    ``o.object_std_mm`` (std) and stay within ``o.object_reach_mm`` of each other (mean):
+    every marker has such a neighbour on its own body, segment to segment through the
+    joints, and none on a second subject who moves on its own a metre away. Bodies are the
+    connected components of that relation (0 = the largest).
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = std.shape[0]
+    with np.errstate(invalid="ignore"):
+        link = (std <= o.object_std_mm) & (mean <= o.object_reach_mm)
+    _, lab = connected_components(csr_matrix(link), directed=False)
+    order = np.argsort(-np.bincount(lab, minlength=lab.max() + 1), kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return rank[lab] if n else lab
+
+
+def _cluster_and_match(template: Template, win, std, mean, o: LabelOptions, timings: dict):
+    """Rigid clusters and the articulated match of calibration tracks (the window's points
+    (n_frames, n, 3) and their distance statistics)."""
+    t = time.perf_counter()
+    clusters = hierarchical_rigid_clusters(std, rigid_tol_mm=o.rigid_tol_mm)
+    timings["clustering"] = timings.get("clustering", 0.0) + time.perf_counter() - t
+    t = time.perf_counter()
+    present_w = ~np.isnan(win[..., 0])
+    rows = _sample_frames(present_w, o.n_samples)
+    match = match_articulated(template, win[rows], std, mean, options=o.match, cluster_labels=clusters.labels,
+                              coverage=present_w.mean(axis=0))
+    timings["matching"] = timings.get("matching", 0.0) + time.perf_counter() - t
+    return clusters, match
 
 
 def _template_fallback(template: Template, scale: float):
@@ -1021,6 +1095,60 @@ def label_trial(points_mm: np.ndarray, template: Template, *, rate_hz: float, me
     conf = _sample_confidence(p, assign, frag_conf, frags, model, o, last)
     timings["labeling"] = time.perf_counter() - t
     return _result(template, cal, assign, conf, method, timings, n_frames, n_cols, frags, tpts, n_dup, computed)
+
+
+def label_subjects(points_mm: np.ndarray, templates, *, rate_hz: float, method: str = "local-kdtree",
+                   options: LabelOptions | None = None) -> list[LabelResult]:
+    """Label several subjects captured together, one template each.
+
+    The subjects are labeled one after the other: each template labels the body it fits
+    best (see :attr:`LabelOptions.object_std_mm`) among the points the templates before it
+    left unlabeled. Give subject-specific templates (each built from that person's own
+    static trial) to have each person labeled by their own; with one template for all,
+    the order in which the bodies are found is the order of the results.
+
+    Parameters
+    ----------
+    points_mm : ndarray of shape (n_frames, n_points, 3)
+        Unlabeled point columns in mm, NaN = missing (as for :func:`label_trial`).
+    templates : sequence of Template
+        One per subject, in labeling order.
+    rate_hz : float
+    method : {"local-kdtree", "similarity-kdtree"}
+    options : LabelOptions, optional
+
+    Returns
+    -------
+    list of LabelResult
+        One per template; assignments index the columns of *points_mm*, and no input
+        sample is given to two subjects.
+
+    Raises
+    ------
+    LabelingError
+        When a subject cannot be labeled (the message says which, counting from 1).
+    """
+    templates = list(templates)
+    if not templates:
+        raise LabelingError("templates: expected at least one template, got none")
+    p = np.array(points_mm, dtype=float, copy=True)
+    results = []
+    for k, template in enumerate(templates):
+        if k and not (~np.isnan(p)).any():
+            raise LabelingError(f"subject {k + 1} of {len(templates)} ({template.marker_set.name}): no point "
+                                f"is left that the subjects before it did not take")
+        try:
+            res = label_trial(p, template, rate_hz=rate_hz, method=method, options=options)
+        except LabelingError as exc:
+            if len(templates) == 1:
+                raise
+            raise LabelingError(f"subject {k + 1} of {len(templates)} ({template.marker_set.name}): "
+                                f"{exc}") from None
+        results.append(res)
+        f, m = np.nonzero(res.assignment >= 0)
+        if f.size:
+            p[f, res.assignment[f, m]] = np.nan          # taken: not a point for the next subject
+    return results
 
 
 def _result(template, cal, assign, conf, method, timings, n_frames, n_cols, frags, tpts, n_dup,
