@@ -172,12 +172,14 @@ def _logging_configured(*, verbose: bool, debug: bool) -> Iterator[None]:
 def _cmd_model_build(args: argparse.Namespace) -> int:
     from kdlabel.replay.offline import build_model
 
-    built = build_model(args.trial, marker_set_spec=args.marker_set, out_path=args.output)
+    built = build_model(args.trial, marker_set_spec=args.marker_set, out_path=args.output,
+                        subject=args.subject)
     template = built.template
     n_geometry = int(template.present.sum())
     out = sys.stdout
     out.write(
-        f"{built.path}: {template.marker_set.name} model from {built.trial} "
+        f"{built.path}: {template.marker_set.name} model from {built.trial}"
+        + (f", subject {args.subject}" if args.subject else "") + " "
         f"({built.n_frames} frames), {len(built.markers_found)} of "
         f"{template.marker_set.n_markers} markers found, {n_geometry} with geometry\n"
     )
@@ -302,6 +304,28 @@ def _label_lines(report: dict, report_path: str | None) -> list[str]:
     return lines
 
 
+def _model_spec(values: list[str]):
+    """``label_file``'s model spec from the ``-m`` values: one model as given (labels without
+    prefix), else one ``(NAME, MODEL)`` per subject (``NAME=MODEL``, or the model's name)."""
+    from kdlabel.replay.offline import SUBJECT_NAME, default_subject_names
+
+    def split(value: str):
+        name, sep, model = value.partition("=")
+        if sep and model and SUBJECT_NAME.fullmatch(name) and not os.path.exists(value):
+            return name, model
+        return None, value
+
+    pairs = [split(v) for v in values]
+    if len(pairs) == 1 and pairs[0][0] is None:
+        return pairs[0][1]
+    defaults = default_subject_names([m for _, m in pairs])
+    return [(name if name is not None else d, m) for (name, m), d in zip(pairs, defaults)]
+
+
+def _model_text(spec) -> str:
+    return spec if isinstance(spec, str) else " + ".join(f"{n}={m}" for n, m in spec)
+
+
 def _is_batch(args: argparse.Namespace) -> bool:
     """Several inputs, or an output that names a folder: label into a folder."""
     out = args.output
@@ -328,7 +352,7 @@ def _cmd_label(args: argparse.Namespace) -> int:
     title = f"labeling {in_path}"
     with StageProgress(LABEL_STAGES, title=title, stream=sys.stderr,
                        enabled=args.progress) as bar:
-        report = label_file(in_path, model_spec=args.model, out_path=args.output,
+        report = label_file(in_path, model_spec=_model_spec(args.model), out_path=args.output,
                             method=args.method, report_path=args.report, progress=bar,
                             min_confidence=args.min_confidence)
     sys.stdout.write("\n".join(_label_lines(report, args.report)) + "\n")
@@ -361,7 +385,8 @@ def _cmd_label_batch(args: argparse.Namespace) -> int:
             _error(outcome.error)
         sys.stdout.flush()
 
-    outcomes = label_files(plans, model_spec=args.model, method=args.method,
+    spec = _model_spec(args.model)
+    outcomes = label_files(plans, model_spec=spec, method=args.method,
                            min_confidence=args.min_confidence, jobs=args.jobs,
                            skip_existing=args.skip_existing, on_done=done,
                            progress_factory=progress if args.jobs == 1 else None)
@@ -379,8 +404,9 @@ def _cmd_label_batch(args: argparse.Namespace) -> int:
         from kdlabel.replay.modelio import write_json_atomic
 
         summary = os.path.join(args.report, SUMMARY_NAME)
-        write_json_atomic(summary, batch_summary(outcomes, plans, model=args.model, method=args.method,
-                                                 min_confidence=args.min_confidence), what="run summary")
+        write_json_atomic(summary, batch_summary(outcomes, plans, model=_model_text(spec), method=args.method,
+                                                 min_confidence=args.min_confidence),
+                          what="run summary")
         text += f"; summary: {summary}"
     sys.stdout.write(text + "\n")
     if any(o.internal for o in failed):
@@ -676,6 +702,9 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
                        "(see examples/markersets/)")
     build.add_argument("-o", "--output", required=True, metavar="MODEL.json",
                        help="model file to write")
+    build.add_argument("--subject", metavar="NAME",
+                       help="in a trial of several subjects, the one to build the model from (its "
+                       "label prefix, NAME:LFHD; default: the one with the most markers)")
     build.set_defaults(_kd_handler=_cmd_model_build)
     show = model_cmds.add_parser(
         "show", parents=[common], help="show a model's marker set, segments and markers",
@@ -695,8 +724,11 @@ def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
                        help="trial(s) to label, or folders of them (their *.c3d), or patterns "
                        "such as 'session/*.c3d'; several go into the folder -o names, each "
                        "under its own file name")
-    label.add_argument("-m", "--model", required=True, metavar="MODEL",
-                       help="built-in model (cmu41, pig) or model JSON from 'model build'")
+    label.add_argument("-m", "--model", required=True, metavar="MODEL", action="append",
+                       help="built-in model (cmu41, pig) or model JSON from 'model build'; "
+                       "several people captured together: one -m NAME=MODEL each (labels "
+                       "NAME:LFHD ..., labeled in that order, each model taking the body it "
+                       "fits best among the points left)")
     label.add_argument("-o", "--output", required=True, metavar="OUT.c3d",
                        help="labeled C3D file to write; with several inputs (or a name ending "
                        "in /, or an existing folder) the folder to write them into, created "

@@ -33,7 +33,7 @@ from kdlabel.engine.markersets import MarkerSetError
 from kdlabel.engine.template import Template, TemplateError
 
 from .c3dio import C3DError, _one_line
-from .modelio import ModelError, load_model
+from .modelio import ModelError
 from . import offline
 from .offline import OfflineError
 
@@ -207,11 +207,11 @@ def batch_summary(outcomes: Sequence[FileOutcome], plans: Sequence[BatchPlan], *
             "n_files": len(files), **{f"n_{k}": v for k, v in counts.items()}, "files": files}
 
 
-# One model per worker process, set by _init_worker.
-_WORKER_MODEL: Template | None = None
+# One model (or one per subject) per worker process, set by _init_worker.
+_WORKER_MODEL: Template | list | None = None
 
 
-def _init_worker(template: Template) -> None:
+def _init_worker(template: Template | list) -> None:
     """A worker process: the model, and SIGINT left to the parent (a Ctrl-C reaches the whole
     process group; the parent lets the files being labeled finish and starts no other)."""
     global _WORKER_MODEL
@@ -219,7 +219,7 @@ def _init_worker(template: Template) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def _label_one(plan: BatchPlan, template: Template | None, method: str, min_confidence: float = 0.0,
+def _label_one(plan: BatchPlan, template: Template | list | None, method: str, min_confidence: float = 0.0,
                progress_factory: Callable | None = None) -> FileOutcome:
     model = template if template is not None else _WORKER_MODEL
     t = time.perf_counter()
@@ -259,8 +259,10 @@ def label_files(
     ----------
     plans : sequence of BatchPlan
         From :func:`plan_batch`.
-    model_spec : str or Template
-        Built-in model name or model JSON (loaded once), or a Template.
+    model_spec : str, Template, or sequence of (name, model)
+        Built-in model name or model JSON (loaded once), or a Template; or
+        one ``(name, model)`` per subject (see
+        :func:`~kdlabel.replay.offline.load_subjects`).
     method : str, default "local-kdtree"
     min_confidence : float, default 0.0
         As :func:`~kdlabel.replay.offline.label_file`'s.
@@ -288,7 +290,11 @@ def label_files(
     """
     if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
         raise OfflineError(f"jobs: expected an integer >= 1, got {jobs!r}")
-    template = model_spec if isinstance(model_spec, Template) else load_model(model_spec)
+    subjects = offline.load_subjects(model_spec)                  # loaded once, for every file
+    if len(subjects) == 1 and subjects[0][0] is None:
+        template = subjects[0][1]
+    else:
+        template = [(name, tmpl) for name, tmpl, _ in subjects]
     folders = {os.path.dirname(os.path.abspath(p.output)) for p in plans}
     folders |= {os.path.dirname(os.path.abspath(p.report)) for p in plans if p.report is not None}
     for folder in sorted(folders):

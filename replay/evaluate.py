@@ -268,14 +268,19 @@ def _is_unlabeled_name(name: str) -> bool:
     return not name or name.startswith("*")
 
 
-def _columns_by_name(trial, key_of) -> tuple[dict[str, list[int]], list[str]]:
-    """Columns per marker key (``key_of(name) -> key or None``), in column order."""
+def _columns_by_name(trial, key_of, prefix_of=None) -> tuple[dict[str, list[int]], list[str]]:
+    """Columns per marker key (``key_of(name) -> key or None``), in column order; with
+    ``prefix_of(subject prefix) -> prefix or None``, keys are ``prefix + key`` (None: the
+    point is ignored)."""
     found: dict[str, list[int]] = {}
     ignored: list[str] = []
     for j, name in enumerate(trial.names):
         if trial.is_model_output[j] or _is_unlabeled_name(name):
             continue
         key = key_of(name)
+        if key is not None and prefix_of is not None:
+            prefix = prefix_of(trial.prefixes[j])
+            key = None if prefix is None else prefix + key
         if key is None:
             ignored.append(trial.labels[j])
             continue
@@ -314,7 +319,10 @@ def evaluate_files(
         Match names through :meth:`MarkerSet.canonical` (case, prefixes,
         aliases); OUT markers outside the set are not evaluated. Without
         it, names match exactly after stripping prefixes, else
-        case-insensitively.
+        case-insensitively. When OUT's labels carry several subject
+        prefixes (several subjects labeled together), the prefix is part of
+        the name: ``Alice:LFHD`` is compared with the truth's point of that
+        subject (prefix case ignored).
     tolerance_mm : float, default 0.5
         See :func:`compare_labels`.
 
@@ -366,12 +374,22 @@ def evaluate_files(
     o_rows = slice(start - out.first_frame, stop - out.first_frame)
     t_rows = slice(start - truth.first_frame, stop - truth.first_frame)
 
+    # Several subjects in OUT (``kdlabel label -m A=... -m B=...``): a marker is its subject's,
+    # and the truth's points are matched by subject prefix too (case ignored).
+    subjects = list(dict.fromkeys(
+        out.prefixes[j] for j, name in enumerate(out.names)
+        if not out.is_model_output[j] and not _is_unlabeled_name(name)))
+    by_subject = len(subjects) > 1
+    own = (lambda p: p) if by_subject else None
+    to_out = {p.lower(): p for p in reversed(subjects)}
+    theirs = (lambda p: to_out.get(p.lower())) if by_subject else None
     if marker_set is not None:
-        out_cols, out_ignored = _columns_by_name(out, marker_set.canonical)
-        order = [m for m in marker_set.markers if m in out_cols]
-        truth_cols, truth_ignored = _columns_by_name(truth, marker_set.canonical)
+        out_cols, out_ignored = _columns_by_name(out, marker_set.canonical, own)
+        order = [p + m for p in (subjects if by_subject else [""]) for m in marker_set.markers
+                 if p + m in out_cols]
+        truth_cols, truth_ignored = _columns_by_name(truth, marker_set.canonical, theirs)
     else:
-        out_cols, out_ignored = _columns_by_name(out, lambda n: n)
+        out_cols, out_ignored = _columns_by_name(out, lambda n: n, own)
         order = list(out_cols)
         exact = set(order)
         upper = {m.upper(): m for m in reversed(order)}
@@ -381,7 +399,20 @@ def evaluate_files(
                 return name
             return upper.get(name.upper())
 
-        truth_cols, truth_ignored = _columns_by_name(truth, truth_key)
+        if by_subject:
+            # The subject's prefix is part of the key: match prefix + name as a whole.
+            truth_cols, truth_ignored = {}, []
+            for j, name in enumerate(truth.names):
+                if truth.is_model_output[j] or _is_unlabeled_name(name):
+                    continue
+                prefix = theirs(truth.prefixes[j])
+                key = None if prefix is None else truth_key(prefix + name)
+                if key is None:
+                    truth_ignored.append(truth.labels[j])
+                else:
+                    truth_cols.setdefault(key, []).append(j)
+        else:
+            truth_cols, truth_ignored = _columns_by_name(truth, truth_key)
     if not order:
         raise EvaluationError(
             f"{out_str}: no labeled marker to evaluate"

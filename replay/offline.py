@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +34,7 @@ import numpy as np
 
 from kdlabel.engine._util import missing_points
 from kdlabel.engine.labeler import (METHODS, LabelingError, LabelResult, computed_columns,
-                                    label_trial)
+                                    label_subjects, label_trial)
 from kdlabel.engine.builtin import builtin_template
 from kdlabel.engine.markersets import BUILTIN_MARKER_SETS, MarkerSet
 from kdlabel.engine.template import Template, TemplateError, build_template, find_swapped_labels
@@ -48,9 +49,12 @@ __all__ = [
     "LABEL_STAGES",
     "ModelBuild",
     "OfflineError",
+    "SUBJECT_NAME",
     "build_model",
+    "default_subject_names",
     "label_file",
     "labeled_output",
+    "load_subjects",
     "low_confidence_spans",
     "run_demo",
 ]
@@ -147,8 +151,10 @@ class ModelBuild:
         }
 
 
-def _marker_columns(trial: C3DTrial, ms: MarkerSet) -> tuple[dict[str, list[int]], list[str]]:
-    """Columns of the trial per marker of ``ms`` (one subject prefix), and the ignored labels."""
+def _marker_columns(trial: C3DTrial, ms: MarkerSet, subject: str | None = None
+                    ) -> tuple[dict[str, list[int]], list[str], list[int]]:
+    """Columns of the trial per marker of ``ms`` (one subject prefix: *subject*'s, else the one
+    with most markers), the ignored labels, and the columns of the other subjects' markers."""
     by_prefix: dict[str, dict[str, list[int]]] = {}
     ignored: list[str] = []
     for j, name in enumerate(trial.names):
@@ -161,18 +167,29 @@ def _marker_columns(trial: C3DTrial, ms: MarkerSet) -> tuple[dict[str, list[int]
             continue
         by_prefix.setdefault(trial.prefixes[j], {}).setdefault(canonical, []).append(j)
     if not by_prefix:
-        return {}, ignored
-    prefix = max(by_prefix, key=lambda p: (len(by_prefix[p]), -list(by_prefix).index(p)))
-    if len(by_prefix) > 1:
+        if subject is not None:
+            raise OfflineError(f"{trial.path}: no {ms.name} marker labeled for subject {subject!r}")
+        return {}, ignored, []
+    if subject is not None:
+        named = {p.rstrip(":").lower(): p for p in by_prefix}
+        if subject.lower() not in named:
+            raise OfflineError(
+                f"{trial.path}: no subject {subject!r} (subjects with {ms.name} markers: "
+                f"{', '.join(repr(p.rstrip(':')) if p else '(no prefix)' for p in by_prefix)})")
+        prefix = named[subject.lower()]
+    else:
+        prefix = max(by_prefix, key=lambda p: (len(by_prefix[p]), -list(by_prefix).index(p)))
+    others = [j for p, cols in by_prefix.items() if p != prefix for js in cols.values() for j in js]
+    if len(by_prefix) > 1 and subject is None:
         others = [p or "(no prefix)" for p in by_prefix if p != prefix]
         logger.warning(
             "%s: labels of several subjects; using %r (%d markers), ignoring %s",
             trial.path, prefix or "(no prefix)", len(by_prefix[prefix]), ", ".join(others),
         )
-        for p in by_prefix:
-            if p != prefix:
-                ignored += [trial.labels[j] for cols in by_prefix[p].values() for j in cols]
-    return by_prefix[prefix], ignored
+    for p in by_prefix:
+        if p != prefix:
+            ignored += [trial.labels[j] for cols in by_prefix[p].values() for j in cols]
+    return by_prefix[prefix], ignored, others
 
 
 def _merged(points: np.ndarray, cols: list[int]) -> np.ndarray:
@@ -182,7 +199,8 @@ def _merged(points: np.ndarray, cols: list[int]) -> np.ndarray:
     return _merge_columns(points, order)
 
 
-def _extra_points(trial: C3DTrial, cols: dict[str, list[int]], points: np.ndarray) -> np.ndarray | None:
+def _extra_points(trial: C3DTrial, cols: dict[str, list[int]], points: np.ndarray,
+                  others: list[int] = ()) -> np.ndarray | None:
     """(n_frames, k, 3) mm: the trial's points that are neither the model's markers nor model outputs.
 
     Unlabeled extra markers (a medial knee marker, a foot model's set) are
@@ -191,7 +209,7 @@ def _extra_points(trial: C3DTrial, cols: dict[str, list[int]], points: np.ndarra
     (exactly rigid with markers: joint centres, segment axes) are left out,
     as the labeler leaves them out of its input.
     """
-    taken = {j for js in cols.values() for j in js}
+    taken = {j for js in cols.values() for j in js} | set(others)   # other subjects' markers are theirs
     cand = [j for j in range(len(trial.names)) if j not in taken and not trial.is_model_output[j]]
     if not cand:
         return None
@@ -209,6 +227,7 @@ def build_model(
     marker_set_spec: str | MarkerSet,
     out_path: str | os.PathLike,
     fix_swaps: bool = True,
+    subject: str | None = None,
 ) -> ModelBuild:
     """Build a model from a labeled C3D trial and save it as JSON.
 
@@ -218,8 +237,8 @@ def build_model(
         A labeled C3D trial of any subject. Points are matched to markers
         by name through :meth:`MarkerSet.canonical` (case, subject prefix,
         aliases); declared model outputs are ignored; a marker labeled on
-        several points is merged. With several subject prefixes, the one
-        with the most markers is used.
+        several points is merged. With several subject prefixes, *subject*'s
+        is used, else the one with the most markers.
     marker_set_spec : str or MarkerSet
         Built-in name, marker-set TOML file (see
         :func:`~kdlabel.replay.modelio.load_marker_set`), or a MarkerSet.
@@ -229,6 +248,10 @@ def build_model(
         For a built-in marker set, check the trial's labels for left/right
         inconsistent pairs (:func:`~kdlabel.engine.template.find_swapped_labels`
         against the built-in template) and swap them back, with a warning.
+    subject : str, optional
+        The subject prefix (``Alice`` for ``Alice:LFHD``, case ignored) whose
+        markers the model is built from, in a trial of several subjects; the
+        other subjects' markers are not taken for extra markers.
 
     Returns
     -------
@@ -238,7 +261,7 @@ def build_model(
     ------
     OfflineError
         When the trial has fewer than 3 markers of the root segment, or its
-        geometry cannot give a template.
+        geometry cannot give a template, or has no *subject*.
     kdlabel.replay.c3dio.C3DError
         When the trial cannot be read.
     ModelError
@@ -250,7 +273,7 @@ def build_model(
     )
     _check_folder(out_str, "model")
     trial = read_c3d(trial_str)
-    cols, ignored = _marker_columns(trial, ms)
+    cols, ignored, others = _marker_columns(trial, ms, subject)
     root = ms.root
     root_found = [m for m in root.markers if m in cols]
     if len(root_found) < min(MIN_ROOT_MARKERS, len(root.markers)):
@@ -268,7 +291,7 @@ def build_model(
     if missing:
         logger.info("%s: no point for %d %s markers: %s", trial_str, len(missing), ms.name,
                        ", ".join(missing))
-    extra = _extra_points(trial, cols, points)
+    extra = _extra_points(trial, cols, points, others)
     try:
         template = build_template(points, marker_set=ms, source=os.path.basename(trial_str),
                                   extra_points_mm=extra)
@@ -399,6 +422,68 @@ def low_confidence_spans(low: np.ndarray, *, merge_gap: int = 1) -> list[list[in
     return [[int(a), int(b)] for a, b in zip(first, last)]
 
 
+#: A subject's name: what its labels are prefixed with (``NAME:LFHD``), as Vicon names them.
+SUBJECT_NAME = re.compile(r"[A-Za-z0-9_.-]+")
+
+
+def load_subjects(model_spec) -> list[tuple[str | None, Template, str]]:
+    """The subjects a :func:`label_file` model spec names, their models loaded.
+
+    Parameters
+    ----------
+    model_spec : str, Template, or sequence of (str or None, str or Template)
+        One model (built-in name, model JSON or Template: one subject, labels
+        without prefix), or one ``(name, model)`` per subject captured
+        together: labels ``NAME:MARKER``, subjects labeled in this order
+        (``name`` None: no prefix; only for a single subject).
+
+    Returns
+    -------
+    list of (name or None, Template, model name)
+
+    Raises
+    ------
+    OfflineError
+        On an empty list, an invalid or repeated name, or a subject without
+        a name beside others.
+    ModelError
+        When a model cannot be loaded.
+    """
+    def one(spec) -> tuple[Template, str]:
+        if isinstance(spec, Template):
+            return spec, spec.source or "<template>"
+        return load_model(spec), os.fspath(spec)
+
+    return [(name, *one(spec)) for name, spec in _subject_specs(model_spec)]
+
+
+def _subject_specs(model_spec) -> list[tuple[str | None, object]]:
+    """(name or None, model) per subject of a model spec, names checked (nothing loaded)."""
+    if isinstance(model_spec, (str, os.PathLike, Template)):
+        return [(None, model_spec)]
+    items = list(model_spec)
+    if not items:
+        raise OfflineError("model: expected at least one subject, got none")
+    seen = set()
+    for name, spec in items:
+        if name is None and len(items) > 1:
+            raise OfflineError(f"model {spec}: every subject needs a name when several are labeled "
+                               f"(NAME=MODEL)")
+        if name is not None and not SUBJECT_NAME.fullmatch(name):
+            raise OfflineError(f"subject name {name!r}: expected letters, digits, '_', '.' or '-'")
+        if name is not None and name.lower() in seen:
+            raise OfflineError(f"subject name {name!r}: given twice")
+        seen.add(None if name is None else name.lower())
+    return items
+
+
+def default_subject_names(specs) -> list[str]:
+    """Names for subjects given without one: the model's file stem (or built-in name),
+    numbered from 1 when several share it (``cmu41_1``, ``cmu41_2``)."""
+    stems = [Path(os.fspath(s)).stem if isinstance(s, (str, os.PathLike)) else "subject" for s in specs]
+    return [f"{st}_{stems[:k].count(st) + 1}" if stems.count(st) > 1 else st for k, st in enumerate(stems)]
+
+
 def label_file(
     in_path: str | os.PathLike,
     *,
@@ -417,8 +502,11 @@ def label_file(
         Input trial. Its labels are not used; declared model outputs
         (``POINT:ANGLES`` ... entries: angles, forces, not positions) are
         left out of labeling and of the output.
-    model_spec : str or Template
-        Built-in model name, model JSON file, or a loaded Template.
+    model_spec : str, Template, or sequence of (name, model)
+        Built-in model name, model JSON file, or a loaded Template; or one
+        ``(name, model)`` per subject captured together (see
+        :func:`load_subjects`): every subject's markers are written, in
+        that order, as ``NAME:MARKER``, then the unidentified points.
     out_path : str or path-like
         Labeled C3D file to write (see the module docstring); must differ
         from ``in_path``.
@@ -449,7 +537,11 @@ def label_file(
         labeler's stages, write (with freeing ezc3d's copy of the input),
         total), ``fps`` (frames per second of
         labeling), ``fps_end_to_end``, ``n_unidentified_points``,
-        ``min_confidence``, ``n_labels_below_min_confidence``, ``info``.
+        ``min_confidence``, ``n_labels_below_min_confidence``, ``info``;
+        ``subjects`` (per subject: ``name``, ``model``, ``marker_set``,
+        ``n_markers_found``, ``info``). With several subjects, ``model`` and
+        ``marker_set`` join theirs with ``+``, marker names carry the
+        subject prefix and every segment its ``subject``.
 
     Raises
     ------
@@ -469,6 +561,7 @@ def label_file(
         raise OfflineError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     if not 0.0 <= min_confidence <= 1.0:
         raise OfflineError(f"min_confidence: expected a number in [0, 1], got {min_confidence!r}")
+    _subject_specs(model_spec)                     # names checked before anything is read
     if os.path.exists(out_str) and os.path.exists(in_str) and os.path.samefile(in_str, out_str):
         raise OfflineError(f"{out_str}: the output would overwrite the input file")
     _check_folder(out_str, "labeled C3D file")
@@ -484,10 +577,11 @@ def label_file(
         timings["read"] = time.perf_counter() - t
     with bar.stage("model"):
         t = time.perf_counter()
-        template = model_spec if isinstance(model_spec, Template) else load_model(model_spec)
+        subjects = load_subjects(model_spec)
         timings["model"] = time.perf_counter() - t
-    model_name = model_spec if isinstance(model_spec, str) else (template.source or "<template>")
-    ms = template.marker_set
+    model_name = " + ".join(name for _, _, name in subjects)
+    prefixes = ["" if name is None else f"{name}:" for name, _, _ in subjects]
+    markers = [p + m for p, (_, tmpl, _) in zip(prefixes, subjects) for m in tmpl.marker_set.markers]
 
     usable = ~trial.is_model_output
     points_mm = trial.points_mm
@@ -498,20 +592,22 @@ def label_file(
                     int((~usable).sum()))
     with bar.stage("label"):
         t = time.perf_counter()
-        result: LabelResult = label_trial(points_mm, template, rate_hz=trial.rate_hz, method=method)
+        results: list[LabelResult] = label_subjects(points_mm, [tmpl for _, tmpl, _ in subjects],
+                                                    rate_hz=trial.rate_hz, method=method)
         label_s = time.perf_counter() - t
-    for stage, seconds in result.timings_s.items():
-        timings[stage] = float(seconds)
+    for result in results:
+        for stage, seconds in result.timings_s.items():
+            timings[stage] = timings.get(stage, 0.0) + float(seconds)
 
-    assign = np.asarray(result.assignment)
-    if assign.shape != (trial.n_frames, ms.n_markers) or (
+    assign = np.concatenate([np.asarray(r.assignment) for r in results], axis=1)
+    if assign.shape != (trial.n_frames, len(markers)) or (
         assign.size and (assign.max() >= trial.n_points or assign.min() < -1)
     ):
         raise LabelingError(
             f"{in_str}: the labeler returned an assignment of shape {assign.shape} with columns "
-            f"outside 0..{trial.n_points - 1} (expected ({trial.n_frames}, {ms.n_markers}))"
+            f"outside 0..{trial.n_points - 1} (expected ({trial.n_frames}, {len(markers)}))"
         )
-    conf = np.asarray(result.confidence)
+    conf = np.concatenate([np.asarray(r.confidence) for r in results], axis=1)
     low = (assign >= 0) & (conf < LOW_CONFIDENCE)
     dropped = (assign >= 0) & (conf < min_confidence)
     if dropped.any():
@@ -519,8 +615,8 @@ def label_file(
     points, residuals, extra_cols = labeled_output(
         trial.raw_points, trial.residuals, assign, usable=usable
     )
-    labels = list(ms.markers) + [f"*{i}" for i in range(extra_cols.size)]
-    descriptions = [""] * ms.n_markers + [
+    labels = markers + [f"*{i}" for i in range(extra_cols.size)]
+    descriptions = [""] * len(markers) + [
         f"unidentified samples of input point {int(j) + 1}" for j in extra_cols
     ]
     with bar.stage("write"):
@@ -534,16 +630,17 @@ def label_file(
 
     seen = assign >= 0
     frames_labeled = seen.sum(axis=0)
-    confidence = result.marker_confidence
+    confidence = np.concatenate([r.marker_confidence for r in results])
+    n_found = [int((r.assignment >= 0).any(axis=0).sum()) for r in results]
     merge_gap = max(1, int(round(LOW_CONFIDENCE_MERGE_S * trial.rate_hz)))
     n = trial.n_frames
     report = {
         "input": in_str,
         "output": out_str,
         "model": model_name,
-        "model_source": template.source,
+        "model_source": " + ".join(tmpl.source for _, tmpl, _ in subjects),
         "method": method,
-        "marker_set": ms.name,
+        "marker_set": " + ".join(tmpl.marker_set.name for _, tmpl, _ in subjects),
         "n_frames": n,
         "first_frame": trial.first_frame,
         "rate_hz": trial.rate_hz,
@@ -560,18 +657,24 @@ def label_file(
                 "frames_below_min_confidence": int(dropped[:, k].sum()),
                 "low_confidence_spans": low_confidence_spans(low[:, k], merge_gap=merge_gap),
             }
-            for k, name in enumerate(ms.markers)
+            for k, name in enumerate(markers)
         ],
         "n_markers_found": int((frames_labeled > 0).sum()),
         "n_labeled_marker_frames": int(seen.sum()),
         "min_confidence": float(min_confidence),
         "n_labels_below_min_confidence": int(dropped.sum()),
-        "segments": list(result.segments),
+        "segments": [seg if name is None else {**seg, "subject": name}
+                     for (name, _, _), r in zip(subjects, results) for seg in r.segments],
         "timings_s": {k: round(v, 4) for k, v in timings.items()},
         "fps": round(n / label_s, 1) if label_s > 0 else None,
         "fps_end_to_end": round(n / timings["total"], 1) if timings["total"] > 0 else None,
         "n_unidentified_points": int(extra_cols.size),
-        "info": dict(result.info),
+        "info": dict(results[0].info) if len(results) == 1 else {"n_subjects": len(results)},
+        "subjects": [
+            {"name": name, "model": mname, "marker_set": tmpl.marker_set.name, "n_markers_found": nf,
+             "info": dict(r.info)}
+            for (name, tmpl, mname), r, nf in zip(subjects, results, n_found)
+        ],
     }
     if report_str is not None:
         try:

@@ -18,6 +18,7 @@ import pytest
 
 from _shared import shared_path
 from kdlabel.daemon import cli
+from kdlabel.engine import labeler
 from kdlabel.engine.labeler import METHODS, LabelResult
 from kdlabel.engine.markersets import builtin_marker_set
 from kdlabel.engine.perturb import make_unlabeled
@@ -292,7 +293,7 @@ def _stub_labeler(monkeypatch, make_assignment):
                            timings_s={"prepare": 0.0, "labeling": 0.0},
                            info={"n_frames": n_frames, "n_columns": n_cols})
 
-    monkeypatch.setattr(offline, "label_trial", fake_label_trial)
+    monkeypatch.setattr(labeler, "label_trial", fake_label_trial)   # what label_subjects calls
 
 
 def test_label_file_output_structure_with_known_assignment(tmp_path, monkeypatch):
@@ -363,7 +364,7 @@ def test_report_lists_the_low_confidence_frames(tmp_path, monkeypatch):
                            segments=[], timings_s={"labeling": 0.0},
                            info={"n_frames": n_frames, "n_columns": 3})
 
-    monkeypatch.setattr(offline, "label_trial", fake_label_trial)
+    monkeypatch.setattr(labeler, "label_trial", fake_label_trial)   # what label_subjects calls
     report = offline.label_file(inp, model_spec="cmu41", out_path=tmp_path / "out.c3d",
                                 report_path=tmp_path / "r.json")
     first, second = report["markers"][:2]
@@ -830,3 +831,87 @@ def test_labeled_output_takes_every_assigned_sample_and_keeps_the_rest_unidentif
                 assert r[f, n_markers + i] == res[f, c]
             else:
                 assert np.isnan(pts[f, n_markers + i]).all() and r[f, n_markers + i] == -1.0
+
+
+# --------------------------------------------------------------------------
+# several people captured together
+
+
+def test_label_two_people_each_with_own_model(tmp_path, capsys):
+    """Two subjects in one capture, each with a model built from another trial of their own
+    (``model build``), labeled with ``-m Bob=bob.json -m Alice=alice.json``: labels
+    ``Bob:LFHD`` ..., ``Alice:LFHD`` ..., each model on its own person, and ``kdlabel eval``
+    matches them with the truth's by subject. Measured: 98.8 % correct, no false label; all
+    that is missed is Alice's RSHO, as when her range of motion is labeled alone with this
+    model (from her squat). Before the subject's scale counted (a template of the subject's
+    own fits another person only at another scale), both models took Alice: 0 % correct."""
+    def trial(seed, motion, height_m, duration_s=5.0):
+        return generate_trial(marker_set="cmu41", motion=motion, duration_s=duration_s, rate_hz=RATE_HZ,
+                              height_m=height_m, seed=seed, noise_mm=0.5, soft_tissue_mm=1.0)
+
+    alice, bob = trial(3, "rom", 1.60), trial(4, "walk", 1.90)
+    for name, tr in (("alice", trial(3, "squat", 1.60)), ("bob", trial(4, "rom", 1.90))):
+        write_new_c3d(tmp_path / f"{name}_own.c3d", labels=list(tr.labels), points_mm=tr.points_mm,
+                      rate_hz=RATE_HZ)
+        code, _, err = run(capsys, "model", "build", str(tmp_path / f"{name}_own.c3d"), "-s", "cmu41",
+                           "-o", str(tmp_path / f"{name}.json"))
+        assert code == 0, err
+    # Bob walks past 1.5 m to Alice's side; the file as a capture system writes it.
+    both = np.concatenate([alice.points_mm, bob.points_mm + [0.0, 1500.0, 0.0]], axis=1) + [6000.0, 0, 0]
+    names = [f"Alice:{m}" for m in alice.labels] + [f"Bob:{m}" for m in bob.labels]
+    order = np.random.default_rng(1).permutation(both.shape[1])
+    write_new_c3d(tmp_path / "truth.c3d", labels=names, points_mm=both, rate_hz=RATE_HZ)
+    write_new_c3d(tmp_path / "in.c3d", labels=[f"*{k}" for k in range(both.shape[1])],
+                  points_mm=both[:, order], rate_hz=RATE_HZ)
+    code, out, err = run(capsys, "label", str(tmp_path / "in.c3d"), "-m", f"Bob={tmp_path / 'bob.json'}",
+                         "-m", f"Alice={tmp_path / 'alice.json'}", "-o", str(tmp_path / "out.c3d"),
+                         "--report", str(tmp_path / "r.json"), "--no-progress")
+    assert code == 0, err
+    found = re.search(r"(\d+) of 82 cmu41 \+ cmu41 markers labeled", out)
+    assert found and int(found.group(1)) >= 81, out
+    labeled = read_c3d(tmp_path / "out.c3d")
+    assert labeled.labels[:82] == [f"Bob:{m}" for m in bob.labels] + [f"Alice:{m}" for m in alice.labels]
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert [s["name"] for s in report["subjects"]] == ["Bob", "Alice"]
+    assert {s.get("subject") for s in report["segments"]} == {"Bob", "Alice"}
+    code, out, err = run(capsys, "eval", str(tmp_path / "out.c3d"), "--truth", str(tmp_path / "truth.c3d"),
+                         "--json")
+    assert code == 0, err
+    result = json.loads(out)
+    overall = result["overall"]
+    assert overall["truth"] == int((~np.isnan(both[..., 0])).sum())     # every point of both people
+    assert overall["correct_fraction"] >= 0.98 and overall["false"] == 0, overall
+    assert len(result["markers"]) == 82 and {"Alice:LFHD", "Bob:LFHD"} <= set(result["markers"])
+
+
+def test_model_build_of_one_subject(tmp_path, capsys):
+    """``model build --subject NAME`` in a trial of two labeled people: that person's markers
+    (case of the prefix ignored), the other's left out; an unknown name is a one-line error."""
+    def trial(seed, height_m):
+        return generate_trial(marker_set="cmu41", motion="rom", duration_s=3.0, rate_hz=RATE_HZ,
+                              height_m=height_m, seed=seed, noise_mm=0.5, soft_tissue_mm=1.0)
+
+    alice, bob = trial(3, 1.60), trial(4, 1.90)
+    both = np.concatenate([alice.points_mm, bob.points_mm + [0.0, 1500.0, 0.0]], axis=1)
+    path = tmp_path / "two.c3d"
+    write_new_c3d(path, labels=[f"Alice:{m}" for m in alice.labels] + [f"Bob:{m}" for m in bob.labels],
+                  points_mm=both, rate_hz=RATE_HZ)
+    sizes = {}
+    for name in ("alice", "BOB"):
+        code, out, err = run(capsys, "model", "build", str(path), "-s", "cmu41", "--subject", name,
+                             "-o", str(tmp_path / f"{name}.json"))
+        assert code == 0 and f"subject {name}" in out and "warning" not in err, (out, err)
+        t = load_model(str(tmp_path / f"{name}.json"))
+        head, ankle = t.markers.index("LFHD"), t.markers.index("LANK")
+        sizes[name] = float(np.linalg.norm(t.body_mean_mm[head] - t.body_mean_mm[ankle]))
+    assert sizes["BOB"] / sizes["alice"] == pytest.approx(1.90 / 1.60, rel=0.05), sizes
+    code, _, err = run(capsys, "model", "build", str(path), "-s", "cmu41", "--subject", "Carol",
+                       "-o", str(tmp_path / "c.json"))
+    assert code == 2
+    assert_one_line_error(err, "no subject 'Carol'", "'Alice', 'Bob'")
+
+
+def test_label_subject_names_checked(tmp_path, capsys):
+    code, _, err = run(capsys, "label", "x.c3d", "-m", "A=cmu41", "-m", "a=cmu41", "-o", str(tmp_path / "o.c3d"))
+    assert code == 2
+    assert_one_line_error(err, "subject name 'a': given twice")
