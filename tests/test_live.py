@@ -737,3 +737,24 @@ def test_ghost_beside_an_occluded_poorly_predicted_marker_takes_no_label(templat
     assert (run.got[:120, k] == k).mean() > 0.9
     assert not (run.got[:, k] == -1).any(), f"the ghost took LUPA in {(run.got[:, k] == -1).sum()} frames"
     assert (run.got[170:, k] == k).all()
+
+
+def test_a_second_person_in_the_volume(template, trial):
+    """A second person walking past 2 m away through the whole stream: the daemon labels one of
+    the two (the one its calibration's template fits best; measured: the walker, 100 % correct,
+    no false label) and gives the other no label. Before calibration told bodies apart, it never
+    calibrated (the whole 14 s spent calibrating)."""
+    other = generate_trial(motion="walk", duration_s=14.0, rate_hz=RATE, seed=4, height_m=1.9, noise_mm=0.5,
+                           soft_tissue_mm=1.0)
+    n = int(14 * RATE)
+    pts = np.concatenate([trial.points_mm[:n], other.points_mm[:n] + [0.0, 2000.0, 0.0]], axis=1)
+    runs = []
+    for k in range(2):          # scored as each person in turn (the other's rows as ghosts)
+        truth = np.full(2 * M, -1)
+        truth[k * M:(k + 1) * M] = np.arange(M)
+        runs.append(stream(LiveLabeler(template, background=False), pts, truth, rng=np.random.default_rng(0)))
+    rates = [r.rates() for r in runs]
+    who = int(np.argmax([c for c, _ in rates]))
+    correct, false = rates[who]
+    assert correct >= 0.99 and false <= 0.005, rates
+    assert runs[who].ghost_labeled <= 0.005 * runs[who].ghost_rows, (runs[who].ghost_labeled, runs[who].ghost_rows)
