@@ -20,7 +20,7 @@ from .rigid import fit_transform, apply_transform
 from .stats import DistanceStats
 
 __all__ = ["Fragments", "remove_duplicates", "find_fragments", "stitch_fragments", "tracks_points",
-           "computed_tracks"]
+           "computed_tracks", "body_labels"]
 
 
 def remove_duplicates(points_mm: np.ndarray, *, tol_mm: float = 0.5, copy: bool = True) -> tuple[np.ndarray, int]:
@@ -613,7 +613,8 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         markers and, over a short fragment, can look nearly exact);
       * a lone exact pair is a marker and a point computed at a fixed offset
         from it (a joint centre, a segment origin): such points lie inside
-        the body, so the member nearer the body's centre is flagged.
+        the body, so the member nearer the body's centre is flagged (its own
+        body's, when several people are captured together: see *body_min_points*).
 
     - **non-positions** stored as points (angles, forces, moments, powers)
       sit away from the body: a track farther than *body_radius_mm* from the
@@ -632,6 +633,10 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         Frames used (evenly spaced over the frames with data).
     body_radius_mm : float
     body_min_points : int
+        A far point with this many points within two thirds of *body_radius_mm*
+        is on a body of its own; groups of this many tracks that keep their
+        distances to each other (0.1 m std, within 0.6 m) are bodies, each
+        with its own centre, when there are several.
     exact_pairs : bool, default=True
         Apply the rules that rest on a pair's exactness alone (the group rule and the
         lone exact pairs). False keeps the points far from the body and the axis ends:
@@ -776,6 +781,13 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     with np.errstate(invalid="ignore"):
         body = nanmedian(np.where(flagged[None, :, None], np.nan, q), axis=1)[:, None]
         inner = np.linalg.norm(q - body, axis=-1)                               # (f, n)
+        # Two people in the capture: the median of all points lies between them, and "inner"
+        # must mean nearer one's own body's centre.
+        for members in _bodies(sd, mean, body_min_points):
+            own = members[~flagged[members]]
+            if own.size:
+                centre = nanmedian(q[:, own], axis=1)[:, None]
+                inner[:, members] = np.linalg.norm(q[:, members] - centre, axis=-1)
     near = np.where(np.isnan(mean), np.inf, mean)
     for j in rows_j:
         if flagged[j]:
@@ -804,6 +816,44 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     # three of its points that only the axis and pair rules flag: cmu_16_07 fragmented).
     _join_flagged(exact, apart, flagged)
     return flagged
+
+
+#: Two points are on one body when their distance keeps within this std and this mean
+#: (mm): every marker has such a neighbour on its own body, none on another person's.
+_BODY_STD_MM, _BODY_REACH_MM = 100.0, 600.0
+
+
+def body_labels(sd, mean, *, std_mm: float = _BODY_STD_MM, reach_mm: float = _BODY_REACH_MM) -> np.ndarray:
+    """(n,) int: the body of every track, numbered by size (0 = the largest).
+
+    Two tracks are on one body when they keep their distance within *std_mm* (std) and
+    stay within *reach_mm* of each other (mean): every marker has such a neighbour on its
+    own body, segment to segment through the joints, and none on a second person who moves
+    on their own a metre away. Bodies are the connected groups of that relation.
+
+    Parameters
+    ----------
+    sd, mean : ndarray of shape (n, n)
+        Distance std and mean of every pair of tracks, mm (NaN: never seen together).
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    with np.errstate(invalid="ignore"):
+        link = (sd <= std_mm) & (mean <= reach_mm)
+    _, lab = connected_components(csr_matrix(link), directed=False)
+    order = np.argsort(-np.bincount(lab), kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    return rank[lab]
+
+
+def _bodies(sd, mean, min_points: int) -> list[np.ndarray]:
+    """The tracks of each body (:func:`body_labels`) of at least *min_points* tracks, when
+    there are several (two people captured together); [] otherwise."""
+    lab = body_labels(sd, mean)
+    groups = [np.flatnonzero(lab == g) for g in np.flatnonzero(np.bincount(lab) >= min_points)]
+    return groups if len(groups) >= 2 else []
 
 
 def _join_flagged(exact, apart, flagged) -> None:

@@ -30,8 +30,8 @@ import numpy as np
 
 from ._util import missing_points, quiet_nan, take_points
 
-from .fragments import (Fragments, computed_tracks, find_fragments, remove_duplicates, stitch_fragments,
-                        tracks_points)
+from .fragments import (Fragments, body_labels, computed_tracks, find_fragments, remove_duplicates,
+                        stitch_fragments, tracks_points)
 from .kdtree import similarity_kdtree_match
 from .matching import ArticulatedMatch, MatchOptions, match_articulated
 from .spectral import hierarchical_rigid_clusters
@@ -100,7 +100,8 @@ class LabelOptions:
         within this reach of each other are on one body; when the window holds
         several such bodies of at least *min_fraction* of the marker set each
         (two subjects, apart and moving on their own), the template is matched
-        on each and labels the one it fits best.
+        on each and labels the one it fits best (see
+        :func:`~kdlabel.engine.fragments.body_labels`).
     body_scale_weight : float
         Choosing among those bodies with a template built from a subject's own
         trial (not a built-in generic one), a body matched at scale s costs
@@ -568,7 +569,7 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
         raise LabelingError(f"calibration window frames {w0}-{w1}: only {ids.size} tracks are present "
                             f"long enough (need at least 3)")
     timings["calibration"] = time.perf_counter() - t
-    objects = _objects(std, mean, o)
+    objects = body_labels(std, mean, std_mm=o.object_std_mm, reach_mm=o.object_reach_mm)
     need = max(3, int(np.ceil(o.min_fraction * template.present.sum())))
     sizes = np.bincount(objects)
     big = np.flatnonzero(sizes >= need)
@@ -584,7 +585,8 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
         own_size = not template.source.startswith("builtin:")
         best = None
         for b in big:
-            sub = np.flatnonzero(objects == b)
+            # The body and the small groups beside it (stray tracks, as without other bodies).
+            sub = np.flatnonzero((objects == b) | ~np.isin(objects, big))
             got = _cluster_and_match(template, win[:, sub], std[np.ix_(sub, sub)], mean[np.ix_(sub, sub)], o,
                                      timings)
             cost = got[1].score
@@ -609,28 +611,6 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
         _late_tracks(track_pts, tm, tc, template, match.scale, o)
     return Calibration(window=(w0, w1), track_ids=ids, clusters=clusters.labels, part=clusters.part,
                        match=match, track_marker=tm, track_confidence=tc)
-
-
-def _objects(std, mean, o: LabelOptions) -> np.ndarray:
-    """(n,) int: the independently moving body each calibration track belongs to.
-
-    Two tracks are on one body when they keep their distance within
-    ``o.object_std_mm`` (std) and stay within ``o.object_reach_mm`` of each other (mean):
-    every marker has such a neighbour on its own body, segment to segment through the
-    joints, and none on a second subject who moves on its own a metre away. Bodies are the
-    connected components of that relation (0 = the largest).
-    """
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    n = std.shape[0]
-    with np.errstate(invalid="ignore"):
-        link = (std <= o.object_std_mm) & (mean <= o.object_reach_mm)
-    _, lab = connected_components(csr_matrix(link), directed=False)
-    order = np.argsort(-np.bincount(lab, minlength=lab.max() + 1), kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    return rank[lab] if n else lab
 
 
 def _cluster_and_match(template: Template, win, std, mean, o: LabelOptions, timings: dict):

@@ -104,30 +104,37 @@ def test_a_subject_that_cannot_be_labeled_is_named():
 # real trials: two CMU subjects put side by side in one capture
 
 
-def _real_pair(first, second, offset_mm):
-    """Two shared CMU trials in one scene: the second's median place moved to the first's,
-    then ``offset_mm`` sideways (the shorter trial ends early: NaN). Returns points, the
-    marker index of every column per subject (-1 on the other's), the rate."""
+def _real_pair(first, second, offset_mm, marker_sets=(None, None), *, crop=False):
+    """Two shared trials (one rate) in one scene: the second's median place moved to the
+    first's, then ``offset_mm`` sideways across the first's direction of travel (the shorter
+    trial ends early: NaN, or with ``crop`` both end with it; declared model outputs left out,
+    undeclared ones kept). Returns the
+    points, the marker index of every column in each subject's marker set (-1 on the other's
+    columns and on points that are no marker), which trial every column comes from, the rate.
+    ``marker_sets``: per trial (default cmu41)."""
     from accuracy import truth_markers
     from kdlabel.replay.c3dio import read_c3d
 
     from _shared import shared_path
 
-    ms = builtin_marker_set("cmu41")
     trials = [read_c3d(shared_path(name)) for name in (first, second)]
+    if trials[0].rate_hz != trials[1].rate_hz:
+        raise ValueError(f"{first} and {second}: rates differ")
     parts, cols = [], []
-    n = max(t.n_frames for t in trials)
-    for t in trials:
+    n = (min if crop else max)(t.n_frames for t in trials)
+    for t, ms in zip(trials, marker_sets):
         usable = ~t.is_model_output
-        p = t.points_mm[:, usable]
+        p = t.points_mm[:n, usable]
         parts.append(np.concatenate([p, np.full((n - p.shape[0],) + p.shape[1:], np.nan)]))
-        cols.append(truth_markers([nm for nm, u in zip(t.names, usable) if u], ms))
-    shift = np.nanmedian(parts[0].reshape(-1, 3), axis=0) - np.nanmedian(parts[1].reshape(-1, 3), axis=0)
-    shift[2] = 0.0                                   # CMU: Z up; Y sideways
-    shift[1] += offset_mm
+        cols.append(truth_markers([nm for nm, u in zip(t.names, usable) if u], ms or builtin_marker_set("cmu41")))
+    flat = parts[0].reshape(-1, 3)
+    shift = np.nanmedian(flat, axis=0) - np.nanmedian(parts[1].reshape(-1, 3), axis=0)
+    shift[2] = 0.0                                   # these files: Z up
+    shift[1 - int(np.argmax(np.nanstd(flat[:, :2], axis=0)))] += offset_mm
     pts = np.concatenate([parts[0], parts[1] + shift], axis=1)
     own = [np.concatenate([cols[0], np.full(cols[1].size, -1)]), np.concatenate([np.full(cols[0].size, -1), cols[1]])]
-    return pts, own, trials[0].rate_hz
+    source = np.repeat([0, 1], [cols[0].size, cols[1].size])
+    return pts, own, source, trials[0].rate_hz
 
 
 @pytest.mark.parametrize("first, second, offset_mm, models", [
@@ -145,7 +152,7 @@ def test_two_real_subjects_labeled(first, second, offset_mm, models):
     from _shared import shared_path
     from kdlabel.replay.offline import build_model
 
-    pts, own, rate_hz = _real_pair(first, second, offset_mm)
+    pts, own, _, rate_hz = _real_pair(first, second, offset_mm)
     ms = builtin_marker_set("cmu41")
     x, col = unlabeled_input(pts, np.arange(pts.shape[1]), rate_hz=rate_hz, seed=0)
     templates = []
@@ -166,3 +173,42 @@ def test_two_real_subjects_labeled(first, second, offset_mm, models):
     assert sorted(who) == [0, 1]
     if models[0] != "builtin":
         assert who[0] == 0, "the subject's own model took the other person"
+
+
+def test_two_real_subjects_of_different_marker_sets():
+    """A Plug-in Gait subject (pig_BELT_C_motion: 35 of its 39 markers, Nexus' model points
+    mixed in; built-in pig template) and a lower-body cluster-set subject (vicon_PLB4_walk:
+    real gaps, 17 unlabeled tracks; template from its static) walking 3 m apart. Measured: both
+    100 % correct; no label on the other person, none on another marker of one's own. As when
+    the walk is labeled alone, some PLB4 labels land on the file's own unlabeled tracks, which
+    are those markers during their gaps (see test_custom_marker_set_plb4_walk). Before the
+    computed-point rules took each person's own centre for "inside the body" (not the median
+    of all points, between the two), LKNE went to the export's knee joint centre: 96.7 %."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from _shared import shared_path
+    from kdlabel.replay.offline import build_model
+
+    toml = str(Path(__file__).resolve().parent.parent / "examples" / "markersets" / "plb4.toml")
+    with tempfile.TemporaryDirectory() as tmp:
+        plb4 = build_model(shared_path("vicon_PLB4_static.c3d"), marker_set_spec=toml,
+                           out_path=os.path.join(tmp, "m.json")).template
+    pig = builtin_template("pig")
+    pts, own, source, rate_hz = _real_pair("pig_BELT_C_motion.c3d", "vicon_PLB4_walk.c3d", 3000.0,
+                                           (pig.marker_set, plb4.marker_set), crop=True)
+    x, col = unlabeled_input(pts, np.arange(pts.shape[1]), rate_hz=rate_hz, seed=0)
+    results = label_subjects(x, [pig, plb4], rate_hz=rate_hz)
+    for k, (r, tmpl) in enumerate(zip(results, (pig, plb4))):
+        truth = np.where(col >= 0, own[k][np.maximum(col, 0)], -1)
+        sc = score(r.assignment, truth, x, tmpl.marker_set)
+        assert sc.correct >= 0.995, f"{tmpl.marker_set.name}: {sc}"
+        lab = r.assignment >= 0
+        src = source[col[np.maximum(r.assignment, 0)]]
+        got = truth[np.maximum(r.assignment, 0)]
+        assert not (lab & (src != k)).any(), f"{tmpl.marker_set.name}: labels on the other person"
+        wrong = lab & (got >= 0) & (got != np.arange(tmpl.marker_set.n_markers)[None])
+        assert wrong.sum() <= 0.001 * lab.sum(), f"{tmpl.marker_set.name}: {int(wrong.sum())} on another marker"
+        if k == 0:
+            assert sc.false <= 0.001, f"pig: {sc}"
