@@ -512,13 +512,17 @@ def _sample_frames(present_w, n_samples):
 
 
 def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, options: LabelOptions,
-              timings: dict) -> Calibration:
+              timings: dict, split_bodies: bool = True) -> Calibration:
     """Cluster and match tracks over a calibration window.
 
     Parameters
     ----------
     track_pts : ndarray of shape (n_frames, n_tracks, 3)
         Stitched tracks, NaN = missing.
+    split_bodies : bool, default True
+        Look for several bodies (people) among the window's tracks (see
+        :attr:`LabelOptions.object_std_mm`) and calibrate on the one the
+        template fits best.
     """
     o = options
     n_frames, n_tracks = track_pts.shape[:2]
@@ -569,38 +573,15 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
         raise LabelingError(f"calibration window frames {w0}-{w1}: only {ids.size} tracks are present "
                             f"long enough (need at least 3)")
     timings["calibration"] = time.perf_counter() - t
-    objects = body_labels(std, mean, std_mm=o.object_std_mm, reach_mm=o.object_reach_mm)
-    need = max(3, int(np.ceil(o.min_fraction * template.present.sum())))
-    sizes = np.bincount(objects)
-    big = np.flatnonzero(sizes >= need)
-    if big.size >= 2:
-        # Several bodies that move independently and stay apart (subjects, or large props),
-        # each with enough tracks to be the template's subject: matched one by one, the one the
-        # template fits best is the subject (its score counts the markers it leaves out).
-        log.info("calibration window frames %d-%d: %d independently moving bodies of %s tracks; the "
-                 "template is matched on each", w0, w1, big.size, ", ".join(str(sizes[b]) for b in big))
-        # A template of the subject's own (not a built-in generic one) also says how big the
-        # subject is: another person's body fits it only at another scale (a walk can score worse
-        # than a range of motion of someone a fifth smaller, at scale 0.78).
-        own_size = not template.source.startswith("builtin:")
-        best = None
-        for b in big:
-            # The body and the small groups beside it (stray tracks, as without other bodies).
-            sub = np.flatnonzero((objects == b) | ~np.isin(objects, big))
-            got = _cluster_and_match(template, win[:, sub], std[np.ix_(sub, sub)], mean[np.ix_(sub, sub)], o,
-                                     timings)
-            cost = got[1].score
-            if own_size:
-                cost += o.body_scale_weight * (np.log(max(got[1].scale, 1e-6)) / 0.1) ** 2
-            log.debug("body of %d tracks: score %.2f at scale %.3f, cost %.2f", sub.size, got[1].score,
-                      got[1].scale, cost)
-            if best is None or cost < best[0]:
-                best = (cost, sub) + got
-        _, sub, clusters, match = best
-        ids, win = ids[sub], win[:, sub]
-        head_of = {j: h for j, h in head_of.items() if h in set(ids.tolist())}
-    else:
-        clusters, match = _cluster_and_match(template, win, std, mean, o, timings)
+    if split_bodies:
+        objects = body_labels(std, mean, std_mm=o.object_std_mm, reach_mm=o.object_reach_mm)
+        need = max(3, int(np.ceil(o.min_fraction * template.present.sum())))
+        big = np.flatnonzero(np.bincount(objects) >= need)
+        if big.size >= 2:
+            on_big = np.isin(objects, big)
+            return _calibrate_bodies(track_pts, template, ids[on_big], objects[on_big], rate_hz=rate_hz,
+                                     options=o, timings=timings, window=(w0, w1))
+    clusters, match = _cluster_and_match(template, win, std, mean, o, timings)
     tm = np.full(n_tracks, -1)
     tc = np.zeros(n_tracks)
     tm[ids] = match.track_marker
@@ -611,6 +592,56 @@ def calibrate(track_pts: np.ndarray, template: Template, *, rate_hz: float, opti
         _late_tracks(track_pts, tm, tc, template, match.scale, o)
     return Calibration(window=(w0, w1), track_ids=ids, clusters=clusters.labels, part=clusters.part,
                        match=match, track_marker=tm, track_confidence=tc)
+
+
+def _calibrate_bodies(track_pts, template: Template, body_tracks, body_of, *, rate_hz, options: LabelOptions,
+                      timings: dict, window) -> Calibration:
+    """:func:`calibrate` on each of several bodies (people) found in a first window, the one
+    the template fits best kept.
+
+    body_tracks, body_of: the tracks of the bodies big enough to be the subject, and which
+    body each is on. Every body is calibrated anew on the tracks that are not the other
+    bodies' (its own, stray ones, and those too short for the first window), with a window of
+    its own: people need not be in the capture volume at the same times. A template of the
+    subject's own (not a built-in generic one) also says how big the subject is: another
+    person's body fits it only at another scale (a walk can score worse than a range of motion
+    of someone a fifth smaller, at scale 0.78): see :attr:`LabelOptions.body_scale_weight`.
+    """
+    o = options
+    n_tracks = track_pts.shape[1]
+    bodies = np.unique(body_of)
+    log.info("calibration window frames %d-%d: %d independently moving bodies of %s tracks; the template "
+             "is matched on each", window[0], window[1], bodies.size,
+             ", ".join(str(int((body_of == b).sum())) for b in bodies))
+    own_size = not template.source.startswith("builtin:")
+    best, failures = None, []
+    for b in bodies:
+        keep = np.setdiff1d(np.arange(n_tracks), body_tracks[body_of != b])
+        t_b: dict = {}
+        try:
+            cal = calibrate(track_pts[:, keep], template, rate_hz=rate_hz, options=o, timings=t_b,
+                            split_bodies=False)
+        except LabelingError as exc:
+            failures.append(str(exc))
+            continue
+        finally:
+            for k, v in t_b.items():
+                timings[k] = timings.get(k, 0.0) + v
+        cost = cal.match.score
+        if own_size:
+            cost += o.body_scale_weight * (np.log(max(cal.match.scale, 1e-6)) / 0.1) ** 2
+        log.debug("body of %d tracks: score %.2f at scale %.3f, cost %.2f", int((body_of == b).sum()),
+                  cal.match.score, cal.match.scale, cost)
+        if best is None or cost < best[0]:
+            best = (cost, keep, cal)
+    if best is None:
+        raise LabelingError(f"none of the {bodies.size} bodies could be calibrated: {failures[0]}")
+    _, keep, cal = best
+    tm = np.full(n_tracks, -1)
+    tc = np.zeros(n_tracks)
+    tm[keep], tc[keep] = cal.track_marker, cal.track_confidence
+    return Calibration(window=cal.window, track_ids=keep[cal.track_ids], clusters=cal.clusters, part=cal.part,
+                       match=cal.match, track_marker=tm, track_confidence=tc)
 
 
 def _cluster_and_match(template: Template, win, std, mean, o: LabelOptions, timings: dict):
