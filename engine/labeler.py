@@ -1142,7 +1142,7 @@ def label_subjects(points_mm: np.ndarray, templates, *, rate_hz: float, method: 
     templates = list(templates)
     if not templates:
         raise LabelingError("templates: expected at least one template, got none")
-    p = np.array(points_mm, dtype=float, copy=True)
+    p = points_mm                        # label_trial copies its input; ours only for a next subject
     results = []
     for k, template in enumerate(templates):
         if k and not (~np.isnan(p)).any():
@@ -1156,8 +1156,10 @@ def label_subjects(points_mm: np.ndarray, templates, *, rate_hz: float, method: 
             raise LabelingError(f"subject {k + 1} of {len(templates)} ({template.marker_set.name}): "
                                 f"{exc}") from None
         results.append(res)
-        f, m = np.nonzero(res.assignment >= 0)
-        if f.size:
+        if k + 1 < len(templates):
+            if k == 0:
+                p = np.array(points_mm, dtype=float, copy=True)
+            f, m = np.nonzero(res.assignment >= 0)
             p[f, res.assignment[f, m]] = np.nan          # taken: not a point for the next subject
     return results
 
