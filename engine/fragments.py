@@ -595,7 +595,7 @@ def _screen_equal_distances(q, seen, items, strict_mm):
 @quiet_nan
 def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_count: int = 20,
                     max_samples: int = 150, body_radius_mm: float = 1500.0, body_min_points: int = 8,
-                    exact_pairs: bool = True) -> np.ndarray:
+                    exact_pairs: bool = True, split_bodies: bool = True) -> np.ndarray:
     """Flag tracks that are not measured markers.
 
     Files exported from modelling software mix other things in with the
@@ -613,8 +613,7 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
         markers and, over a short fragment, can look nearly exact);
       * a lone exact pair is a marker and a point computed at a fixed offset
         from it (a joint centre, a segment origin): such points lie inside
-        the body, so the member nearer the body's centre is flagged (its own
-        body's, when several people are captured together: see *body_min_points*).
+        the body, so the member nearer the body's centre is flagged.
 
     - **non-positions** stored as points (angles, forces, moments, powers)
       sit away from the body: a track farther than *body_radius_mm* from the
@@ -635,14 +634,17 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     body_min_points : int
         A far point with this many points within two thirds of *body_radius_mm*
         is on a body of its own; groups of this many tracks that keep their
-        distances to each other (0.1 m std, within 0.6 m) are bodies, each
-        with its own centre, when there are several.
+        distances to each other (:func:`body_labels`) are bodies.
     exact_pairs : bool, default=True
         Apply the rules that rest on a pair's exactness alone (the group rule and the
         lone exact pairs). False keeps the points far from the body and the axis ends:
         for a subject who stands still, whose markers keep their distances as exactly
         as computed points do over short fragments (see
         :func:`kdlabel.engine.labeler.label_trial`).
+    split_bodies : bool, default=True
+        When there are several bodies (people captured together), apply the
+        rules to each body's tracks alone (its own centre, its own frames), and
+        to all tracks for those on no body.
 
     Returns
     -------
@@ -678,6 +680,17 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     sd = st.std(min_count=min(min_count, max(2, rows.size // 2)))
     mean = st.mean()
     np.fill_diagonal(sd, np.inf)
+    groups = _bodies(sd, mean, body_min_points) if split_bodies else []
+    if groups:
+        # Several people captured together: the rules below speak of one body (its centre, the
+        # frames it is seen in). Each body is looked at alone, as its own file would be; the
+        # points on no body as they are among all.
+        kw = dict(std_mm=std_mm, min_count=min_count, max_samples=max_samples, body_radius_mm=body_radius_mm,
+                  body_min_points=body_min_points, exact_pairs=exact_pairs, split_bodies=False)
+        out = computed_tracks(p, **kw)
+        for members in groups:
+            out[members] = computed_tracks(p[:, members], **kw)
+        return out
     # Exact only relative to how much the two points move: markers that stand still (feet on
     # the floor through a lift, a static trial's heel) keep their distances to camera noise,
     # as their positions do (distance std 0.4-1.8 times the position's); points computed from
@@ -781,13 +794,6 @@ def computed_tracks(track_points_mm: np.ndarray, *, std_mm: float = 0.05, min_co
     with np.errstate(invalid="ignore"):
         body = nanmedian(np.where(flagged[None, :, None], np.nan, q), axis=1)[:, None]
         inner = np.linalg.norm(q - body, axis=-1)                               # (f, n)
-        # Two people in the capture: the median of all points lies between them, and "inner"
-        # must mean nearer one's own body's centre.
-        for members in _bodies(sd, mean, body_min_points):
-            own = members[~flagged[members]]
-            if own.size:
-                centre = nanmedian(q[:, own], axis=1)[:, None]
-                inner[:, members] = np.linalg.norm(q[:, members] - centre, axis=-1)
     near = np.where(np.isnan(mean), np.inf, mean)
     for j in rows_j:
         if flagged[j]:
