@@ -268,19 +268,23 @@ def _is_unlabeled_name(name: str) -> bool:
     return not name or name.startswith("*")
 
 
-def _columns_by_name(trial, key_of, prefix_of=None) -> tuple[dict[str, list[int]], list[str]]:
+def _columns_by_name(trial, key_of, prefix_of=None, *, whole=False) -> tuple[dict[str, list[int]], list[str]]:
     """Columns per marker key (``key_of(name) -> key or None``), in column order; with
     ``prefix_of(subject prefix) -> prefix or None``, keys are ``prefix + key`` (None: the
-    point is ignored)."""
+    point is ignored), or with *whole* ``key_of(prefix + name)``."""
     found: dict[str, list[int]] = {}
     ignored: list[str] = []
     for j, name in enumerate(trial.names):
         if trial.is_model_output[j] or _is_unlabeled_name(name):
             continue
-        key = key_of(name)
-        if key is not None and prefix_of is not None:
-            prefix = prefix_of(trial.prefixes[j])
-            key = None if prefix is None else prefix + key
+        prefix = "" if prefix_of is None else prefix_of(trial.prefixes[j])
+        if prefix is None:
+            key = None
+        elif whole:
+            key = key_of(prefix + name)
+        else:
+            key = key_of(name)
+            key = None if key is None else prefix + key
         if key is None:
             ignored.append(trial.labels[j])
             continue
@@ -399,20 +403,8 @@ def evaluate_files(
                 return name
             return upper.get(name.upper())
 
-        if by_subject:
-            # The subject's prefix is part of the key: match prefix + name as a whole.
-            truth_cols, truth_ignored = {}, []
-            for j, name in enumerate(truth.names):
-                if truth.is_model_output[j] or _is_unlabeled_name(name):
-                    continue
-                prefix = theirs(truth.prefixes[j])
-                key = None if prefix is None else truth_key(prefix + name)
-                if key is None:
-                    truth_ignored.append(truth.labels[j])
-                else:
-                    truth_cols.setdefault(key, []).append(j)
-        else:
-            truth_cols, truth_ignored = _columns_by_name(truth, truth_key)
+        # With subjects, the prefix is part of the key: prefix + name matched as a whole.
+        truth_cols, truth_ignored = _columns_by_name(truth, truth_key, theirs, whole=True)
     if not order:
         raise EvaluationError(
             f"{out_str}: no labeled marker to evaluate"
